@@ -1,0 +1,2 @@
+"""hvc: hierarchical visuomotor control of simulated humanoids."""
+__version__ = "0.1.0"
