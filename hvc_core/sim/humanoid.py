@@ -11,7 +11,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-import hvc_core.sim  # noqa: F401  (chooses the GL backend first)
+
 
 PHYSICS_TIMESTEP = 0.005
 CONTROL_TIMESTEP = 0.03

@@ -1,0 +1,78 @@
+"""The hot path: one control step of the humanoid and its egocentric proprioception.
+
+`HumanoidSim.step` runs the SPEC's 6 physics substeps with raw `mujoco` calls, split as
+mj_step2 / mj_step / mj_step1 so that positions, velocities and sensors in `data` are those
+of the new state without an extra mj_forward. Proprioception is NumPy indexing into `data`.
+"""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from hvc_core.sim.humanoid import N_SUBSTEPS, Humanoid
+
+
+class HumanoidSim:
+    """A model, its data and the walker's index tables; one instance per environment."""
+
+    def __init__(self, model: mujoco.MjModel, humanoid: Humanoid | None = None):
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.humanoid = humanoid or Humanoid.from_model(model)
+        h = self.humanoid
+        self._act = np.array([a for a in range(model.nu)])[: len(h.actuator_joint)]
+        nj = h.num_joints
+        n_app = len(h.appendage_bodies)
+        # Layout of the proprioception vector, fixed for the lifetime of the sim.
+        sizes = {"joints_pos": nj, "joints_vel": nj, "appendages_pos": 3 * n_app,
+                 "velocimeter": 3, "gyro": 3, "accelerometer": 3, "world_zaxis": 3}
+        self.proprio_slices, start = {}, 0
+        for k, n in sizes.items():
+            self.proprio_slices[k] = slice(start, start + n)
+            start += n
+        self.proprio_size = start
+        mujoco.mj_forward(model, self.data)
+
+    # --- state -----------------------------------------------------------------------------
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
+        """Set the walker's generalized state (root + joints) and recompute derived quantities."""
+        d = self.data
+        d.qpos[:] = qpos
+        d.qvel[:] = 0.0 if qvel is None else qvel
+        d.act[:] = 0.0
+        d.time = 0.0
+        mujoco.mj_forward(self.model, d)
+
+    # --- dynamics --------------------------------------------------------------------------
+    def step(self, ctrl: np.ndarray) -> None:
+        """One control step (N_SUBSTEPS physics steps) with the given normalized action."""
+        m, d = self.model, self.data
+        d.ctrl[self._act] = ctrl
+        mujoco.mj_step2(m, d)
+        mujoco.mj_step(m, d, N_SUBSTEPS - 1)
+        mujoco.mj_step1(m, d)
+
+    # --- observation -----------------------------------------------------------------------
+    def proprioception(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Egocentric proprioception (SPEC §1) as one float32 vector; see `proprio_slices`."""
+        h, d, s = self.humanoid, self.data, self.proprio_slices
+        if out is None:
+            out = np.empty(self.proprio_size, np.float32)
+        rot = d.xmat[h.root_body].reshape(3, 3)
+        out[s["joints_pos"]] = d.qpos[h.joint_qpos]
+        out[s["joints_vel"]] = d.qvel[h.joint_qvel]
+        out[s["appendages_pos"]] = ((d.xpos[h.appendage_bodies] - d.xpos[h.root_body]) @ rot).ravel()
+        out[s["velocimeter"]] = d.sensordata[h.sensor_velocimeter]
+        out[s["gyro"]] = d.sensordata[h.sensor_gyro]
+        out[s["accelerometer"]] = d.sensordata[h.sensor_accelerometer]
+        out[s["world_zaxis"]] = rot[2]
+        return out
+
+    def end_effectors_egocentric(self) -> np.ndarray:
+        """Root-to-end-effector vectors in the root frame, (4, 3)."""
+        h, d = self.humanoid, self.data
+        rot = d.xmat[h.root_body].reshape(3, 3)
+        return (d.xpos[h.end_effector_bodies] - d.xpos[h.root_body]) @ rot
+
+    def fatal_contact(self) -> bool:
+        return self.humanoid.fatal_contact(self.data)
