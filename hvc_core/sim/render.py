@@ -6,6 +6,8 @@ from the egocentric view, as dm_control does.
 """
 from __future__ import annotations
 
+import contextlib
+
 import mujoco
 import numpy as np
 
@@ -14,13 +16,34 @@ import numpy as np
 WALKER_INVISIBLE_GROUP = 1  # dm_control's CMU humanoid puts head geoms the camera sees through here
 
 
+# The agent camera's GL context is built with no multisampling and coarser tessellation of
+# the built-in capsules/spheres: at 64×64 the frames look the same (see the README), and on
+# llvmpipe MSAA and fine meshes cost ~4× the frame time.
+FAST_QUALITY = {"offsamples": 0, "numslices": 12, "numstacks": 8}
+
+
+@contextlib.contextmanager
+def _visual_quality(model: mujoco.MjModel, **values):
+    """Temporarily change model.vis.quality (read when a GL context is built)."""
+    q = model.vis.quality
+    old = {k: getattr(q, k) for k in values}
+    try:
+        for k, v in values.items():
+            setattr(q, k, v)
+        yield
+    finally:
+        for k, v in old.items():
+            setattr(q, k, v)
+
+
 class Camera:
     """One offscreen renderer bound to one camera of a model."""
 
     def __init__(self, model: mujoco.MjModel, camera: int | str, width: int = 64, height: int = 64,
                  fast: bool = True, hide_groups: tuple[int, ...] = ()):
         self.model = model
-        self.renderer = mujoco.Renderer(model, height=height, width=width)
+        with _visual_quality(model, **(FAST_QUALITY if fast else {})):
+            self.renderer = mujoco.Renderer(model, height=height, width=width)
         self.camera = camera
         self.option = mujoco.MjvOption()
         for g in hide_groups:
@@ -39,6 +62,11 @@ class Camera:
 
     def close(self) -> None:
         if self.renderer is not None:
+            # mujoco's Renderer frees its GL objects in whatever context is current, which
+            # breaks another live renderer; make ours current first.
+            gl = getattr(self.renderer, "_gl_context", None)
+            if gl is not None:
+                gl.make_current()
             self.renderer.close()
             self.renderer = None
 

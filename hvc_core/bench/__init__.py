@@ -1,0 +1,1 @@
+"""Benchmarks (`hvc bench …`): throughput ratios measured in one run (SPEC §10)."""

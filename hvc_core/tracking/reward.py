@@ -1,0 +1,68 @@
+"""The tracking reward of eqs. 1–2 (SPEC §3), as a pure function of walker and reference
+features that also returns every energy term."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+TERMS = ("qpos", "qvel", "ori", "ee", "vel", "gyro")
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    w_qpos: float = 5.0
+    w_qvel: float = 1.0
+    w_ori: float = 20.0
+    w_ee: float = 2.0
+    w_vel: float = 1.0
+    w_gyro: float = 1.0
+    beta: float = 10.0
+
+    @property
+    def w_total(self) -> float:
+        return self.w_qpos + self.w_qvel + self.w_ori + self.w_ee + self.w_vel + self.w_gyro
+
+    def weight(self, term: str) -> float:
+        return getattr(self, f"w_{term}")
+
+
+@dataclasses.dataclass
+class TrackingFeatures:
+    """What the reward compares, for the walker or the reference at one time."""
+
+    joints_pos: np.ndarray  # (56,)
+    joints_vel: np.ndarray  # (56,)
+    root_quat: np.ndarray  # (4,) w, x, y, z (global)
+    end_effectors: np.ndarray  # (4, 3) root-to-end-effector vectors in the root frame
+    body_vel: np.ndarray  # (3,) global translational velocity of the root
+    gyro: np.ndarray  # (3,) root angular velocity
+
+
+def quat_angle(q: np.ndarray, q_ref: np.ndarray) -> float:
+    """‖log(q · q_ref⁻¹)‖₂: the angle (rad, in [0, π]) of the rotation between two unit
+    quaternions (the norm of the SO(3) logarithm)."""
+    # Scalar part of q · conj(q_ref) is the dot product; sign-invariant.
+    dot = min(1.0, abs(float(np.dot(q, q_ref))))
+    return 2.0 * float(np.arccos(dot))
+
+
+def energies(walker: TrackingFeatures, ref: TrackingFeatures) -> dict[str, float]:
+    """Every energy term of eq. 2 (before weighting)."""
+    return {
+        "qpos": float(np.mean(np.abs(walker.joints_pos - ref.joints_pos))),
+        "qvel": float(np.mean(np.abs(walker.joints_vel - ref.joints_vel))),
+        "ori": quat_angle(walker.root_quat, ref.root_quat),
+        "ee": float(np.mean(np.linalg.norm(walker.end_effectors - ref.end_effectors, axis=-1))),
+        "vel": 0.1 * float(np.mean(np.abs(walker.body_vel - ref.body_vel))),
+        "gyro": 0.1 * float(np.linalg.norm(walker.gyro - ref.gyro)),
+    }
+
+
+def tracking_reward(walker: TrackingFeatures, ref: TrackingFeatures,
+                    cfg: RewardConfig = RewardConfig()) -> tuple[float, dict[str, float]]:
+    """r = exp(−β·E_total / w_total) ∈ (0, 1], and the energy terms with E_total."""
+    e = energies(walker, ref)
+    total = sum(cfg.weight(k) * e[k] for k in TERMS)
+    e["total"] = total
+    return float(np.exp(-cfg.beta * total / cfg.w_total)), e
