@@ -170,9 +170,13 @@ def find_cycle(qpos: np.ndarray, qvel: np.ndarray, humanoid: Humanoid, rate: flo
     zaxis = Rotation.from_quat(qpos[:, [4, 5, 6, 3]]).inv().apply(np.array([0.0, 0.0, 1.0]))
     feats = np.concatenate([qpos[:, humanoid.joint_qpos], qpos[:, 2:3] * 5, zaxis * 2], axis=1)
     lo, hi = int(round(cfg.min_period_s * rate)), int(round(cfg.max_period_s * rate))
+    speed = np.abs(qvel[:, humanoid.joint_qvel]).mean(axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(speed)])
     best = []
     for i in range(n):
         for j in range(i + lo, min(i + hi, n - 1) + 1):
+            if (cum[j] - cum[i]) / (j - i) < cfg.min_joint_speed:
+                continue  # a still stretch (e.g. standing before a jump) is not a gait cycle
             d = float(np.sqrt(np.mean((feats[i] - feats[j]) ** 2)))
             best.append((d, j - i, i, j))
     if not best:
