@@ -228,6 +228,6 @@ def parse_bvh(path: str | Path) -> Bvh:
         try:
             line_no, toks = cur.next_tokens(f"motion line {f + 1} of {n_frames}")
         except BvhError:
-            raise BvhError(path, len(cur.lines), f"file ends after {f} of {n_frames} motion lines (truncated?)") from None
+            raise BvhError(path, len(cur.lines) + 1, f"expected motion line {f + 1} of {n_frames}, but the file ends (truncated?)") from None
         motion[f] = _floats(path, line_no, toks, n_channels, f"motion line {f + 1}")
     return Bvh(str(path), joints, frame_time, motion)

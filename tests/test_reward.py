@@ -1,0 +1,78 @@
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hvc_core.tracking.reward import RewardConfig, TrackingFeatures, energies, quat_angle, tracking_reward
+
+
+def _features(seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    return TrackingFeatures(rng.normal(size=56), rng.normal(size=56), q / np.linalg.norm(q),
+                            rng.normal(size=(4, 3)), rng.normal(size=3), rng.normal(size=3))
+
+
+def test_weights_are_the_paper_values():
+    c = RewardConfig()
+    assert (c.w_qpos, c.w_qvel, c.w_ori, c.w_gyro, c.w_vel, c.w_ee, c.beta) == (5, 1, 20, 1, 1, 2, 10)
+    assert c.w_total == 30
+
+
+def test_perfect_tracking_gives_exactly_one():
+    f = _features()
+    r, e = tracking_reward(f, dataclasses.replace(f))
+    assert r == 1.0
+    assert all(v == 0.0 for v in e.values())
+
+
+@pytest.mark.parametrize("field, term", [("joints_pos", "qpos"), ("joints_vel", "qvel"), ("root_quat", "ori"),
+                                         ("end_effectors", "ee"), ("body_vel", "vel"), ("gyro", "gyro")])
+def test_each_term_moves_energy_the_right_way(field, term):
+    ref = _features()
+    small, big = dataclasses.replace(ref), dataclasses.replace(ref)
+    if field == "root_quat":
+        rot = Rotation.from_quat(ref.root_quat[[1, 2, 3, 0]])
+        for obj, ang in ((small, 0.1), (big, 0.4)):
+            q = (Rotation.from_rotvec([0, 0, ang]) * rot).as_quat()
+            obj.root_quat = q[[3, 0, 1, 2]]
+    else:
+        setattr(small, field, getattr(ref, field) + 0.1)
+        setattr(big, field, getattr(ref, field) + 0.4)
+    r0, e0 = tracking_reward(ref, ref)
+    r1, e1 = tracking_reward(small, ref)
+    r2, e2 = tracking_reward(big, ref)
+    assert 0 == e0[term] < e1[term] < e2[term]
+    assert r0 > r1 > r2 > 0
+    others = [k for k in e1 if k not in (term, "total")]
+    assert all(e1[k] == 0 for k in others)
+
+
+def test_hand_computed_case():
+    z56 = np.zeros(56)
+    ref = TrackingFeatures(z56, z56, np.array([1.0, 0, 0, 0]), np.zeros((4, 3)), np.zeros(3), np.zeros(3))
+    ang = 0.5  # rotation about x by 0.5 rad
+    walker = TrackingFeatures(
+        joints_pos=np.full(56, 0.2),                       # E_qpos = 0.2
+        joints_vel=np.r_[np.full(28, 1.0), np.full(28, -3.0)],  # E_qvel = mean |.| = 2.0
+        root_quat=np.array([math.cos(ang / 2), math.sin(ang / 2), 0, 0]),  # E_ori = 0.5
+        end_effectors=np.array([[0.3, 0.4, 0], [0, 0, 0], [0, 0, 0], [0, 0, 1.0]]),  # E_ee = (0.5+1)/4
+        body_vel=np.array([1.0, -2.0, 3.0]),               # E_vel = 0.1 · 2 = 0.2
+        gyro=np.array([3.0, 4.0, 0.0]))                    # E_gyro = 0.1 · 5 = 0.5
+    r, e = tracking_reward(walker, ref)
+    expect = {"qpos": 0.2, "qvel": 2.0, "ori": 0.5, "ee": 0.375, "vel": 0.2, "gyro": 0.5}
+    for k, v in expect.items():
+        assert e[k] == pytest.approx(v, abs=1e-12), k
+    total = 5 * 0.2 + 1 * 2.0 + 20 * 0.5 + 2 * 0.375 + 1 * 0.2 + 1 * 0.5  # = 14.45
+    assert e["total"] == pytest.approx(total)
+    assert r == pytest.approx(math.exp(-10 * 14.45 / 30))
+
+
+def test_quat_angle_sign_invariant():
+    q = np.array([0.9, 0.1, 0.3, 0.2])
+    q /= np.linalg.norm(q)
+    assert quat_angle(q, -q) == pytest.approx(0.0, abs=1e-7)
+    assert quat_angle(np.array([1.0, 0, 0, 0]), np.array([0.0, 0, 0, 1])) == pytest.approx(math.pi)
+    assert energies(_features(1), _features(1))["ori"] == pytest.approx(0.0, abs=1e-7)

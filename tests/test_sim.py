@@ -1,0 +1,112 @@
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+from hvc_core.sim.humanoid import N_SUBSTEPS, PHYSICS_TIMESTEP, Humanoid, floor_model
+from hvc_core.sim.physics import HumanoidSim
+from hvc_core.sim.render import egocentric_camera
+
+
+@pytest.fixture(scope="module")
+def dmc_env():
+    from dm_control.locomotion.examples import basic_cmu_2019
+    env = basic_cmu_2019.cmu_humanoid_go_to_target(random_state=0)
+    env.reset()
+    yield env
+    env.close()
+
+
+def test_model_matches_spec():
+    m = floor_model()
+    h = Humanoid.from_model(m)
+    assert m.opt.timestep == PHYSICS_TIMESTEP and N_SUBSTEPS == 6
+    assert h.num_joints == 56 and m.nu == 56
+    assert np.all(m.actuator_ctrlrange == [-1, 1])
+
+
+def test_fast_step_equals_raw_mj_step(dmc_env):
+    m = dmc_env.physics.model.ptr
+    q0, v0 = dmc_env.physics.data.qpos.copy(), dmc_env.physics.data.qvel.copy()
+    sim = HumanoidSim(m)
+    sim.set_state(q0, v0)
+    raw = mujoco.MjData(m)
+    raw.qpos[:], raw.qvel[:] = q0, v0
+    mujoco.mj_forward(m, raw)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, 56)
+        sim.step(a)
+        raw.ctrl[:] = a
+        mujoco.mj_step(m, raw, N_SUBSTEPS)
+    assert np.array_equal(sim.data.qpos, raw.qpos) and np.array_equal(sim.data.qvel, raw.qvel)
+
+
+def test_proprioception_matches_dm_control_observables(dmc_env):
+    """hvc's NumPy proprioception equals the composer observables for the same state."""
+    physics = dmc_env.physics
+    walker = dmc_env.task._walker
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        dmc_env.step(rng.uniform(-1, 1, 56))
+    sim = HumanoidSim(physics.model.ptr)
+    sim.set_state(physics.data.qpos.copy(), physics.data.qvel.copy())
+    # Sensor values need the same forward pass in both.
+    physics.forward()
+    p = sim.proprioception()
+    s = sim.proprio_slices
+    obs = walker.observables
+    # dm_control lists joints in actuator order; hvc in model order.
+    order = sim.humanoid.actuator_joint
+    assert np.allclose(p[s["joints_pos"]][order], obs.joints_pos(physics), atol=1e-5)
+    assert np.allclose(p[s["joints_vel"]][order], obs.joints_vel(physics), atol=1e-4)
+    assert np.allclose(p[s["appendages_pos"]], obs.appendages_pos(physics), atol=1e-5)
+    assert np.allclose(p[s["velocimeter"]], obs.sensors_velocimeter(physics), atol=1e-4)
+    assert np.allclose(p[s["gyro"]], obs.sensors_gyro(physics), atol=1e-4)
+    assert np.allclose(p[s["world_zaxis"]], obs.world_zaxis(physics), atol=1e-5)
+
+
+def test_egocentric_frame_fast_path(dmc_env):
+    m = dmc_env.physics.model.ptr
+    sim = HumanoidSim(m)
+    sim.set_state(dmc_env.physics.data.qpos.copy())
+    cam = egocentric_camera(m, sim.humanoid.camera_egocentric)
+    f0 = cam.render(sim.data).copy()
+    assert f0.shape == (64, 64, 3) and f0.dtype == np.uint8 and f0.std() > 5
+    q = sim.data.qpos.copy()
+    q[2] += 0.5
+    sim.set_state(q)
+    f1 = cam.render(sim.data)
+    assert np.abs(f1.astype(int) - f0).mean() > 1  # the view moves with the body
+    # A second renderer created and closed must not break the first one.
+    other = egocentric_camera(m, sim.humanoid.camera_egocentric)
+    other.close()
+    assert np.array_equal(cam.render(sim.data), f1)
+    cam.close()
+
+
+def test_gl_backend_respects_explicit_setting():
+    code = "import os, hvc_core; print(os.environ['MUJOCO_GL'])"
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, MUJOCO_GL="osmesa"),
+                         capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "osmesa"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out in ("egl", "osmesa")
+
+
+def test_bench_env_json_keys():
+    out = subprocess.run([sys.executable, "-m", "hvc_core", "bench", "env", "--json", "--steps", "40",
+                          "--vision-steps", "4"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    import json
+    res = json.loads(out.stdout)
+    for k in ("raw_ctl_steps_per_s", "hvc_ctl_steps_per_s", "dmc_ctl_steps_per_s", "proprio_ratio_vs_raw",
+              "hvc_vision_steps_per_s", "dmc_vision_steps_per_s", "vision_ratio_vs_dmc", "render_fps_fast",
+              "render_fps_default"):
+        assert res[k] > 0, k
+    assert res["same_states"] is True
+    assert res["proprio_ratio_vs_raw"] == pytest.approx(res["hvc_ctl_steps_per_s"] / res["raw_ctl_steps_per_s"])
