@@ -24,7 +24,8 @@ def _rate(fn, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
-def bench_env(steps: int = 1000, vision_steps: int = 100, render_frames: int = 300, seed: int = 0) -> dict:
+def bench_env(steps: int = 1000, vision_steps: int = 100, render_frames: int = 300, seed: int = 0,
+              rounds: int = 3) -> dict:
     """Every loop runs the same number of steps from the same state with the same actions."""
     from dm_control.locomotion.examples import basic_cmu_2019
 
@@ -57,14 +58,24 @@ def bench_env(steps: int = 1000, vision_steps: int = 100, render_frames: int = 3
         for i in range(n):
             dmc.step(acts[i])
 
-    run_raw(5), run_hvc(5)  # warm up (the dm_control env was stepped by its reset)
-    raw.qpos[:], raw.qvel[:] = qpos0, qvel0
-    mujoco.mj_forward(model, raw)
-    env.set_state(qpos0, qvel0)
-    out["raw_ctl_steps_per_s"] = _rate(run_raw, steps)
-    out["hvc_ctl_steps_per_s"] = _rate(run_hvc, steps)
+    def restart():
+        raw.qpos[:], raw.qvel[:], raw.act[:], raw.time = qpos0, qvel0, 0.0, 0.0
+        mujoco.mj_forward(model, raw)
+        env.set_state(qpos0, qvel0)
+
+    # Raw and hvc alternate over a few rounds from the same state (the median of each is
+    # reported), so that clock-frequency drift does not favour whichever runs first.
+    raw_rates, hvc_rates = [], []
+    same = True
+    for _ in range(rounds):
+        restart()
+        raw_rates.append(_rate(run_raw, steps))
+        hvc_rates.append(_rate(run_hvc, steps))
+        same &= bool(np.array_equal(raw.qpos, env.sim.data.qpos))
+    out["raw_ctl_steps_per_s"] = float(np.median(raw_rates))
+    out["hvc_ctl_steps_per_s"] = float(np.median(hvc_rates))
     out["dmc_ctl_steps_per_s"] = _rate(run_dmc, steps)
-    out["same_states"] = bool(np.allclose(raw.qpos, env.sim.data.qpos))
+    out["same_states"] = same
     out["proprio_ratio_vs_raw"] = out["hvc_ctl_steps_per_s"] / out["raw_ctl_steps_per_s"]
     out["dmc_ratio_vs_raw"] = out["dmc_ctl_steps_per_s"] / out["raw_ctl_steps_per_s"]
     dmc.close()
