@@ -112,8 +112,12 @@ def bench_env(steps: int = 1000, vision_steps: int = 100, render_frames: int = 3
 
     # --- render rate of the agent camera: fast path vs default scene options ------------
     data = venv.sim.data
-    for key, fast, n in (("render_fps_fast", True, render_frames), ("render_fps_default", False, max(render_frames // 10, 5))):
-        cam = egocentric_camera(vmodel, venv.sim.humanoid.camera_egocentric, fast=fast)
+    n_default = max(render_frames // 10, 5)
+    variants = (("render_fps_fast", dict(fast=True), render_frames),
+                ("render_fps_fast_flags_only", dict(fast=True, quality={}), render_frames),
+                ("render_fps_default", dict(fast=False), n_default))
+    for key, kwargs, n in variants:
+        cam = egocentric_camera(vmodel, venv.sim.humanoid.camera_egocentric, **kwargs)
         cam.render(data)
 
         def run_render(k, cam=cam):

@@ -40,9 +40,11 @@ class Camera:
     """One offscreen renderer bound to one camera of a model."""
 
     def __init__(self, model: mujoco.MjModel, camera: int | str, width: int = 64, height: int = 64,
-                 fast: bool = True, hide_groups: tuple[int, ...] = ()):
+                 fast: bool = True, hide_groups: tuple[int, ...] = (), quality: dict | None = None):
         self.model = model
-        with _visual_quality(model, **(FAST_QUALITY if fast else {})):
+        if quality is None:
+            quality = FAST_QUALITY if fast else {}
+        with _visual_quality(model, **quality):
             self.renderer = mujoco.Renderer(model, height=height, width=width)
         self.camera = camera
         self.option = mujoco.MjvOption()
@@ -77,9 +79,11 @@ class Camera:
             pass
 
 
-def egocentric_camera(model: mujoco.MjModel, camera_id: int, size: int = 64, fast: bool = True) -> Camera:
+def egocentric_camera(model: mujoco.MjModel, camera_id: int, size: int = 64, fast: bool = True,
+                      quality: dict | None = None) -> Camera:
     """The agent's 64×64 view from `walker/egocentric` (fast path unless fast=False)."""
-    return Camera(model, camera_id, size, size, fast=fast, hide_groups=(WALKER_INVISIBLE_GROUP,))
+    return Camera(model, camera_id, size, size, fast=fast, hide_groups=(WALKER_INVISIBLE_GROUP,),
+                  quality=quality)
 
 
 def tracking_camera(model: mujoco.MjModel, width: int = 320, height: int = 240) -> Camera:
