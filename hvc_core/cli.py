@@ -124,6 +124,103 @@ def cmd_bench_env(args) -> int:
     return 0
 
 
+# --- low-level skills --------------------------------------------------------------------
+def cmd_train_ll(args) -> int:
+    import dataclasses
+
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.tracker import CONTROLLERS, SkillConfig, SkillTrainer
+
+    if args.controller not in CONTROLLERS:
+        raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
+    if args.controller == "clip" and not args.clip:
+        raise CliError("--clip is required for --controller clip")
+    cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.library or "",
+                      transitions=args.transitions or "", steps=args.steps, seed=args.seed)
+    cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
+    if args.eval_every:
+        cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
+                                  log_every=max(100, args.eval_every // 10))
+    try:
+        trainer = SkillTrainer(cfg, args.run, resume=args.resume, serial=args.serial, ray_address=args.ray_address,
+                               progress=not args.json)
+    except (CheckpointError, KeyError, FileNotFoundError) as e:
+        raise CliError(str(e).strip('"')) from None
+    try:
+        res = trainer.train()
+    finally:
+        trainer.close()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"run {args.run}: env_steps {res['env_steps']}, learner_steps {res['learner_steps']}, "
+              f"fraction_tracked {res['fraction_tracked']:.3f}, mean_reward {res['mean_reward']:.3f}, "
+              f"{res['wall_seconds']:.0f} s")
+    return 0
+
+
+def cmd_eval_ll(args) -> int:
+    from hvc_core.runs.checkpoint import CheckpointError, resolve_checkpoint
+    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    from hvc_core.skills.zoo import ZOO_DIR, zoo_entries
+
+    if args.zoo:
+        targets = [(name, path) for name, path in zoo_entries()]
+        if not targets:
+            raise CliError(f"{ZOO_DIR}: no shipped skills")
+    elif args.target:
+        targets = [(None, args.target)]
+    else:
+        raise CliError("give a run folder or checkpoint, or --zoo")
+    rows = []
+    for name, target in targets:
+        try:
+            path = resolve_checkpoint(target)
+            policy, cfg = load_policy(path)
+        except CheckpointError as e:
+            raise CliError(str(e)) from None
+        env = make_env(cfg, "eval", seed=args.seed)
+        res = evaluate(policy, env, args.episodes)
+        rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
+                     "controller": cfg["controller"], "checkpoint": str(path), **res})
+    if args.json:
+        print(json.dumps(rows if args.zoo else rows[0], indent=2))
+    else:
+        _print_table([{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()} for r in rows],
+                     ["skill", "controller", "clip", "episodes", "fraction_tracked", "mean_reward", "episode_length"])
+    return 0
+
+
+def cmd_fragments_build(args) -> int:
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.fragments import build_fragments, fragment_counts, save_fragments
+    try:
+        lib = build_fragments(args.skills, args.length, args.duplicate)
+    except (CheckpointError, ValueError, KeyError) as e:
+        raise CliError(str(e)) from None
+    save_fragments(args.out, lib)
+    counts = fragment_counts(lib)
+    if args.json:
+        print(json.dumps(counts, indent=2))
+    else:
+        print(f"{counts['total']} fragments of {args.length} steps written to {args.out}: {counts['per_clip']}")
+    return 0
+
+
+def cmd_fragments_list(args) -> int:
+    from hvc_core.skills.fragments import fragment_counts, load_fragments
+    try:
+        counts = fragment_counts(load_fragments(args.file))
+    except (FileNotFoundError, ValueError) as e:
+        raise CliError(str(e)) from None
+    if args.json:
+        print(json.dumps(counts, indent=2))
+    else:
+        _print_table([{"clip": k, "fragments": v} for k, v in counts["per_clip"].items()], ["clip", "fragments"])
+        print(f"total {counts['total']} (length {counts['length']} steps, duplicate ×{counts['duplicate']})")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job on the embedded default: the shipped clip library and the env benchmark."""
     from hvc_core.mocap.library import DEFAULT_LIBRARY
@@ -159,6 +256,43 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--loops", type=int, default=3, help="cycles to play for cyclic clips")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=cmd_mocap_show)
+
+    tll = sub.add_parser("train-ll", help="train a low-level skill (tracking policy or controller)")
+    tll.add_argument("--clip", help="clip id to track (controller 'clip')")
+    tll.add_argument("--controller", default="clip", help="clip | steerable | switching")
+    tll.add_argument("--run", required=True, help="run folder, e.g. runs/run-09_04")
+    tll.add_argument("--steps", type=int, default=200_000, help="environment steps to train for (in total)")
+    tll.add_argument("--actors", type=int, default=1, help="Ray actors")
+    tll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")
+    tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
+    tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    tll.add_argument("--library", help="clip library (default: the shipped one)")
+    tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
+    tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
+    tll.add_argument("--seed", type=int, default=0)
+    tll.add_argument("--json", action="store_true")
+    tll.set_defaults(func=cmd_train_ll)
+    ell = sub.add_parser("eval-ll", help="evaluate a skill on held-out start times")
+    ell.add_argument("target", nargs="?", help="run folder or checkpoint file")
+    ell.add_argument("--zoo", action="store_true", help="evaluate every shipped skill")
+    ell.add_argument("--episodes", type=int, default=10)
+    ell.add_argument("--seed", type=int, default=0)
+    ell.add_argument("--json", action="store_true")
+    ell.set_defaults(func=cmd_eval_ll)
+
+    frag = sub.add_parser("fragments", help="control-fragment libraries cut from single-clip skills")
+    fsub = frag.add_subparsers(dest="fragments_command", required=True)
+    fb = fsub.add_parser("build", help="cut skills into fragments of k control steps with feature keys")
+    fb.add_argument("--skills", nargs="+", required=True, help="run folders or checkpoints of single-clip skills")
+    fb.add_argument("--length", type=int, default=3, help="fragment length k in control steps (default 3 = 0.09 s)")
+    fb.add_argument("--duplicate", type=int, default=1, help="redundant copies of every fragment")
+    fb.add_argument("--out", required=True, help="fragment library file (JSON)")
+    fb.add_argument("--json", action="store_true")
+    fb.set_defaults(func=cmd_fragments_build)
+    fl = fsub.add_parser("list", help="fragment count per clip and in total")
+    fl.add_argument("file")
+    fl.add_argument("--json", action="store_true")
+    fl.set_defaults(func=cmd_fragments_list)
 
     demo = sub.add_parser("demo", help="main job on the shipped defaults: clip table and env benchmark")
     demo.add_argument("--steps", type=int, default=1000)

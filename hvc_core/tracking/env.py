@@ -1,10 +1,13 @@
 """Single-clip tracking environment (SPEC §4): the low-level trainer's world.
 
 Observation = egocentric proprioception + normalized clip time (a sawtooth per gait cycle
-for cyclic clips). Episodes start at a random reference time in the reference pose and
-velocity, and end when a body other than hands/feet touches the ground, or at clip end
-(cyclic clips: after `cycles_per_episode` loops). The reference is the clip resampled to
-the control step, so reference frame k is the target after k control steps.
+for cyclic clips) + any controller inputs. Episodes start at a random reference time in the
+reference pose and velocity, and end when a body other than hands/feet touches the ground,
+or at clip end (cyclic clips: after `cycles_per_episode` loops). The reference is the clip
+resampled to the control step, so reference frame k is the target after k control steps.
+
+At reset the env lays out the episode's reference as arrays (`EpisodeReference`); the
+steerable and switching controllers only change how that reference is built.
 """
 from __future__ import annotations
 
@@ -34,46 +37,83 @@ class StepResult:
     frame: int
 
 
+@dataclasses.dataclass
+class EpisodeReference:
+    """Per-step reference of one episode; index 0 is the start state."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    end_effectors: np.ndarray
+    gyro: np.ndarray
+    body_vel: np.ndarray
+    phase: np.ndarray  # the normalized time input
+    inputs: np.ndarray  # extra policy inputs (turn rate, behaviour one-hot …), (N+1, k)
+
+    def __len__(self) -> int:
+        return len(self.qpos)
+
+
+def loop_clip(clip: Clip, start: int, n_frames: int) -> dict[str, np.ndarray]:
+    """Frames start..start+n_frames−1 of a clip, looping cyclic clips with their displacement."""
+    idx = np.arange(start, start + n_frames)
+    k = idx % clip.num_frames if clip.cyclic else idx
+    cycles = idx // clip.num_frames if clip.cyclic else np.zeros_like(idx)
+    qpos = clip.qpos[k].copy()
+    qpos[:, :3] += cycles[:, None] * clip.cycle_displacement
+    f = clip.features
+    phase = (k / clip.num_frames) if clip.cyclic else (k / max(clip.num_frames - 1, 1))
+    return {"qpos": qpos, "qvel": clip.qvel[k], "end_effectors": f["end_effectors"][k], "gyro": f["gyro"][k],
+            "body_vel": f["body_vel"][k], "phase": phase.astype(np.float64), "k": k}
+
+
 class TrackingEnv:
     """Tracks one reference clip with the position-controlled humanoid on a floor."""
 
+    num_inputs = 0  # extra policy inputs beyond proprioception and time
+
     def __init__(self, clip: Clip, config: TrackingConfig = TrackingConfig(), seed: int = 0,
-                 model=None):
+                 model=None, start_frames: list[int] | None = None):
         self.config = config
         self.sim = HumanoidSim(model if model is not None else floor_model())
         self.humanoid = self.sim.humanoid
         rate = 1.0 / CONTROL_TIMESTEP
-        poser = ReferencePoser(self.sim.model)
-        self.clip = clip if abs(clip.frame_rate - rate) < 1e-9 else clip.resampled(rate, poser)
+        self.poser = ReferencePoser(self.sim.model)
+        self.clip = clip if abs(clip.frame_rate - rate) < 1e-9 else clip.resampled(rate, self.poser)
         self.rng = np.random.default_rng(seed)
         self._n = self.clip.num_frames
-        self._last_frame = self._n * config.cycles_per_episode if self.clip.cyclic else self._n - 1
-        f = self.clip.features
-        self._ref_q, self._ref_v = self.clip.qpos, self.clip.qvel
-        self._ref_ee, self._ref_gyro, self._ref_vel = f["end_effectors"], f["gyro"], f["body_vel"]
-        self.observation_size = self.sim.proprio_size + 1
+        self.observation_size = self.sim.proprio_size + 1 + self.num_inputs
         self.action_size = len(self.humanoid.actuator_joint)
-        self.frame = 0
+        self.frame = self.start_frame = 0
+        self.ref: EpisodeReference | None = None
         self._obs = np.empty(self.observation_size, np.float32)
+        self.start_frames = np.arange(self.num_start_frames) if start_frames is None else np.asarray(start_frames)
 
-    # --- reference -------------------------------------------------------------------------
-    def _index(self, frame: int) -> tuple[int, int]:
-        """(frame within the clip, completed cycles) for an episode frame."""
-        if self.clip.cyclic:
-            return frame % self._n, frame // self._n
-        return frame, 0
+    # --- the episode's reference -----------------------------------------------------------
+    @property
+    def last_frame(self) -> int:
+        return self._n * self.config.cycles_per_episode if self.clip.cyclic else self._n - 1
+
+    @property
+    def num_start_frames(self) -> int:
+        """Start frames that leave at least one step to take."""
+        return self._n if self.clip.cyclic else self._n - 1
+
+    def episode_reference(self, start_frame: int) -> EpisodeReference:
+        """The reference from `start_frame` to the clip end (override for controllers)."""
+        d = loop_clip(self.clip, start_frame, self.last_frame - start_frame + 1)
+        return EpisodeReference(d["qpos"], d["qvel"], d["end_effectors"], d["gyro"], d["body_vel"], d["phase"],
+                                np.zeros((len(d["qpos"]), 0)))
+
+    def _t(self, frame: int) -> int:
+        return frame - self.start_frame
 
     def reference_qpos(self, frame: int) -> np.ndarray:
-        k, c = self._index(frame)
-        q = self._ref_q[k].copy()
-        q[:3] += c * self.clip.cycle_displacement
-        return q
+        return self.ref.qpos[self._t(frame)]
 
     def reference_features(self, frame: int) -> TrackingFeatures:
-        k, _ = self._index(frame)
-        h = self.humanoid
-        return TrackingFeatures(self._ref_q[k, h.joint_qpos], self._ref_v[k, h.joint_qvel],
-                                self._ref_q[k, 3:7], self._ref_ee[k], self._ref_vel[k], self._ref_gyro[k])
+        t, h, r = self._t(frame), self.humanoid, self.ref
+        return TrackingFeatures(r.qpos[t, h.joint_qpos], r.qvel[t, h.joint_qvel], r.qpos[t, 3:7],
+                                r.end_effectors[t], r.body_vel[t], r.gyro[t])
 
     def walker_features(self) -> TrackingFeatures:
         h, d = self.humanoid, self.sim.data
@@ -83,35 +123,46 @@ class TrackingEnv:
 
     def clip_time(self, frame: int) -> float:
         """Normalized time input: frame/(T−1), or the sawtooth phase for cyclic clips."""
-        if self.clip.cyclic:
-            return (frame % self._n) / self._n
-        return frame / max(self._n - 1, 1)
+        return float(self.ref.phase[self._t(frame)])
+
+    def reference_dataset(self) -> tuple[np.ndarray, np.ndarray]:
+        """(s*_t, a*_{t+1}) for every start frame: the observation in the reference state and
+        the normalized action that targets the next reference pose (pre-training data)."""
+        obs, act = [], []
+        for f in range(self.num_start_frames):
+            obs.append(self.reset(start_frame=f))
+            act.append(self.humanoid.pose_to_ctrl(self.reference_qpos(f + 1)[self.humanoid.joint_qpos]))
+        return np.array(obs), np.array(act, np.float32)
 
     @property
-    def num_start_frames(self) -> int:
-        """Start frames that leave at least one step to take."""
-        return self._n if self.clip.cyclic else self._n - 1
+    def episode_budget(self) -> int:
+        """Steps from the episode's start to its end (denominator of fraction tracked)."""
+        return len(self.ref) - 1 if self.ref is not None else self.last_frame
 
     # --- episode ---------------------------------------------------------------------------
     def observation(self) -> np.ndarray:
-        self.sim.proprioception(self._obs[:-1])
-        self._obs[-1] = self.clip_time(self.frame)
+        p = self.sim.proprio_size
+        self.sim.proprioception(self._obs[:p])
+        t = self._t(self.frame)
+        self._obs[p] = self.ref.phase[t]
+        self._obs[p + 1:] = self.ref.inputs[t]
         return self._obs.copy()
 
     def reset(self, start_frame: int | None = None) -> np.ndarray:
         """Start in the reference pose and velocity at a random (or given) reference time."""
         if start_frame is None:
-            start_frame = int(self.rng.integers(0, self.num_start_frames))
+            start_frame = int(self.rng.choice(self.start_frames))
         if not 0 <= start_frame < self.num_start_frames:
             raise ValueError(f"start_frame must be in [0, {self.num_start_frames}), got {start_frame}")
-        self.frame = start_frame
-        k, _ = self._index(start_frame)
-        self.sim.set_state(self.reference_qpos(start_frame), self._ref_v[k])
+        self.frame = self.start_frame = start_frame
+        self.ref = self.episode_reference(start_frame)
+        self.sim.set_state(self.ref.qpos[0], self.ref.qvel[0])
         return self.observation()
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None, frame: int = 0) -> np.ndarray:
         """Place the humanoid in an arbitrary state (tests, analyses)."""
-        self.frame = frame
+        self.frame = self.start_frame = frame
+        self.ref = self.episode_reference(frame)
         self.sim.set_state(qpos, qvel)
         return self.observation()
 
@@ -121,5 +172,5 @@ class TrackingEnv:
         reward, energies = tracking_reward(self.walker_features(), self.reference_features(self.frame),
                                            self.config.reward)
         fell = self.sim.fatal_contact()
-        done = fell or self.frame >= self._last_frame
+        done = fell or self._t(self.frame) >= len(self.ref) - 1
         return StepResult(self.observation(), reward, done, fell, energies, self.frame)

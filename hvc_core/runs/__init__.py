@@ -1,0 +1,1 @@
+"""Run folders: config, metrics (JSON lines + TensorBoard), checkpoints, evaluation logs."""

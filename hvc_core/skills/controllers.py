@@ -1,0 +1,202 @@
+"""The structured low-level controllers (SPEC §5): steerable and switching.
+
+Both are tracking environments whose episode reference is built at reset:
+- Steerable: one run gait cycle, looped; at every cycle a random constant turn rate is
+  drawn, and the reference heading rotates at that rate (root positions integrated from the
+  rotated cycle displacement, root quaternion, velocities and gyro rotated consistently).
+  The steering input u ∈ [−1.5, 1.5] (held for a cycle) is an extra policy input; the turn
+  rate is u·`turn_rate_per_unit` rad/s.
+- Switching: a Markov process over behaviours along a designed transition graph (a JSON
+  file); each behaviour is a clip segment (one gait cycle for cyclic clips), placed so that
+  its start root pose continues the previous segment's end (position and heading), with a
+  short linear joint blend at the seam. Switches happen at segment ends. A 1-of-k input
+  names the current behaviour.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
+
+STEER_RANGE = 1.5
+DEFAULT_TRANSITIONS = Path(__file__).resolve().parent.parent / "data" / "transitions.json"
+
+
+def _yaw_rotation(yaw: np.ndarray) -> Rotation:
+    return Rotation.from_rotvec(np.outer(yaw, [0.0, 0.0, 1.0]))
+
+
+def _rotate_reference(d: dict, yaw: np.ndarray, origin: np.ndarray, new_origin: np.ndarray,
+                      yaw_rate: np.ndarray | None = None) -> dict:
+    """Rotate a reference segment about z by a per-frame yaw, re-integrating root positions
+    from the segment's own displacements so that the path bends with the heading."""
+    q = d["qpos"].copy()
+    rz = _yaw_rotation(yaw)
+    steps = np.diff(d["qpos"][:, :3], axis=0, prepend=d["qpos"][:1, :3])
+    steps[:, 2] = 0.0
+    rotated = rz.apply(steps)
+    xy = new_origin[:2] + np.cumsum(rotated, axis=0)[:, :2]
+    q[:, :2] = xy
+    q[:, 2] = d["qpos"][:, 2] - origin[2] + new_origin[2]
+    root = Rotation.from_quat(d["qpos"][:, [4, 5, 6, 3]])
+    new_root = rz * root
+    q[:, 3:7] = new_root.as_quat()[:, [3, 0, 1, 2]]
+    qvel = d["qvel"].copy()
+    qvel[:, :3] = rz.apply(d["qvel"][:, :3])
+    body_vel = rz.apply(d["body_vel"])
+    gyro = d["gyro"].copy()
+    if yaw_rate is not None:  # extra turning, seen in the root frame
+        gyro = gyro + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
+        qvel[:, 3:6] = d["qvel"][:, 3:6] + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
+    return {**d, "qpos": q, "qvel": qvel, "body_vel": body_vel, "gyro": gyro}
+
+
+def _heading(quat_wxyz: np.ndarray) -> float:
+    fwd = Rotation.from_quat(quat_wxyz[[1, 2, 3, 0]]).apply([0.0, 0.0, 1.0])
+    return float(np.arctan2(fwd[1], fwd[0]))
+
+
+class SteerableEnv(TrackingEnv):
+    num_inputs = 1
+
+    def __init__(self, clip, config, seed: int = 0, turn_rate_per_unit: float = 0.5, **kw):
+        if not clip.cyclic:
+            raise ValueError(f"steerable controller needs a cyclic clip (gait cycle); {clip.id} is not cyclic")
+        self.turn_rate_per_unit = turn_rate_per_unit
+        super().__init__(clip, config, seed=seed, **kw)
+        self.steering: np.ndarray = np.zeros(config.cycles_per_episode + 1)
+        self.fixed_steering: float | None = None  # set by a high level or tests
+
+    def episode_reference(self, start_frame: int) -> EpisodeReference:
+        n = self.last_frame - start_frame + 1
+        d = loop_clip(self.clip, start_frame, n)
+        cycles = (np.arange(start_frame, start_frame + n)) // self._n
+        n_cycles = int(cycles.max() - cycles.min()) + 1
+        if self.fixed_steering is not None:
+            u = np.full(n_cycles, float(self.fixed_steering))
+        else:
+            u = self.rng.uniform(-STEER_RANGE, STEER_RANGE, n_cycles)
+        self.steering = u
+        u_frame = u[cycles - cycles.min()]
+        rate = u_frame * self.turn_rate_per_unit
+        dt = 1.0 / self.clip.frame_rate
+        yaw = np.concatenate([[0.0], np.cumsum(rate[:-1] * dt)])
+        d = _rotate_reference(d, yaw, d["qpos"][0, :3], d["qpos"][0, :3], yaw_rate=rate)
+        return EpisodeReference(d["qpos"], d["qvel"], d["end_effectors"], d["gyro"], d["body_vel"], d["phase"],
+                                (u_frame / STEER_RANGE)[:, None])
+
+
+def load_transitions(path: str | Path) -> dict:
+    """Read and check a transition-graph file: behaviours → clip ids, and transition weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: transition-graph file not found")
+    try:
+        g = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    for key in ("behaviours", "transitions"):
+        if key not in g:
+            raise ValueError(f"{path}: missing field {key!r}")
+    names = list(g["behaviours"])
+    for a, row in g["transitions"].items():
+        if a not in names or any(b not in names for b in row):
+            raise ValueError(f"{path}: field 'transitions.{a}' names behaviours outside {names}")
+        if not row or min(row.values()) < 0 or sum(row.values()) <= 0:
+            raise ValueError(f"{path}: field 'transitions.{a}' must have non-negative weights with a positive sum")
+    return g
+
+
+class SwitchingEnv(TrackingEnv):
+    """A tracking env over a sequence of behaviour segments; `clip` is the first behaviour's."""
+
+    def __init__(self, clips: dict, graph: dict, config, seed: int = 0, segments_per_episode: int = 6,
+                 blend_frames: int = 4, **kw):
+        self.graph = graph
+        self.behaviours = list(graph["behaviours"])
+        self.num_inputs = len(self.behaviours)
+        self.segments_per_episode = segments_per_episode
+        self.blend_frames = blend_frames
+        first = clips[graph["behaviours"][self.behaviours[0]]]
+        super().__init__(first, config, seed=seed, **kw)
+        rate = self.clip.frame_rate
+        self.segments = {}
+        for b, cid in graph["behaviours"].items():
+            c = clips[cid]
+            c = c if abs(c.frame_rate - rate) < 1e-9 else c.resampled(rate, self.poser)
+            self.segments[b] = c
+        self.sequence: list[str] = []
+        self.forced_next: str | None = None  # set by a high level
+
+    @property
+    def num_start_frames(self) -> int:
+        return len(self.behaviours)  # a start "frame" here is the first behaviour
+
+    @property
+    def last_frame(self) -> int:
+        return sum(self.segments[b].num_frames for b in self.behaviours) * self.segments_per_episode
+
+    def _next(self, b: str) -> str:
+        row = self.graph["transitions"][b]
+        names, w = list(row), np.array(list(row.values()), float)
+        return str(self.rng.choice(names, p=w / w.sum()))
+
+    def episode_reference(self, start_frame: int) -> EpisodeReference:
+        b = self.behaviours[start_frame % len(self.behaviours)]
+        parts, seq = [], []
+        origin, heading, last_joints = None, None, None
+        for s in range(self.segments_per_episode):
+            seq.append(b)
+            clip = self.segments[b]
+            d = loop_clip(clip, 0, clip.num_frames + 1 if clip.cyclic else clip.num_frames)
+            if origin is not None:
+                dyaw = heading - _heading(d["qpos"][0, 3:7])
+                target = np.r_[origin[:2], d["qpos"][0, 2]]
+                d = _rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
+                if last_joints is not None:
+                    m = min(self.blend_frames, len(d["qpos"]))
+                    w = (np.arange(m) + 1) / (m + 1)
+                    d["qpos"][:m, 7:] = (1 - w[:, None]) * last_joints + w[:, None] * d["qpos"][:m, 7:]
+            one_hot = np.zeros((len(d["qpos"]), len(self.behaviours)))
+            one_hot[:, self.behaviours.index(b)] = 1.0
+            d["inputs"] = one_hot
+            # the last frame of a segment is the first of the next: keep it only at the end
+            keep = slice(0, len(d["qpos"]) - 1) if s < self.segments_per_episode - 1 else slice(None)
+            parts.append({k: v[keep] for k, v in d.items() if k != "k"})
+            origin, heading = d["qpos"][-1, :3], _heading(d["qpos"][-1, 3:7])
+            last_joints = d["qpos"][-1, 7:]
+            b = self._next(b)
+        self.sequence = seq
+        cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return EpisodeReference(cat["qpos"], cat["qvel"], cat["end_effectors"], cat["gyro"], cat["body_vel"],
+                                cat["phase"], cat["inputs"])
+
+    def reference_dataset(self) -> tuple[np.ndarray, np.ndarray]:
+        obs, act = [], []
+        for f in range(self.num_start_frames):
+            self.reset(start_frame=f)
+            for t in range(len(self.ref) - 1):
+                self.sim.set_state(self.ref.qpos[t], self.ref.qvel[t])
+                self.frame = self.start_frame + t
+                obs.append(self.observation())
+                act.append(self.humanoid.pose_to_ctrl(self.ref.qpos[t + 1, self.humanoid.joint_qpos]))
+        self.reset()
+        return np.array(obs), np.array(act, np.float32)
+
+
+def make_controller_env(cfg, lib: dict, split: str, seed: int):
+    from hvc_core.skills.zoo import STANDARD_SKILLS
+    if cfg.controller == "steerable":
+        clip_id = cfg.clip or STANDARD_SKILLS["run"]
+        return SteerableEnv(lib[clip_id], cfg.tracking, seed=seed)
+    if cfg.controller == "switching":
+        graph = load_transitions(cfg.transitions or DEFAULT_TRANSITIONS)
+        missing = [c for c in graph["behaviours"].values() if c not in lib]
+        if missing:
+            raise KeyError(f"transition graph names clips {missing} that are not in the library")
+        return SwitchingEnv(lib, graph, cfg.tracking, seed=seed)
+    raise ValueError(f"unknown controller {cfg.controller!r}")

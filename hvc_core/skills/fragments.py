@@ -1,0 +1,113 @@
+"""Control fragments (SPEC §5, cold switching): each single-clip policy cut at fixed times
+into fragments of k control steps. Fragment j of clip c runs policy c with τ starting at
+j·k/len and ticking for k steps. Each fragment carries feature keys of its nominal start
+and end pose (root-frame velocity, orientation as the gravity direction in the root frame,
+root-relative end-effector positions), measured by rolling the policy from the reference.
+Redundant copies (`duplicate`) and extra skills are added without retraining."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hvc_core.io import write_json_atomic
+from hvc_core.runs.checkpoint import resolve_checkpoint
+from hvc_core.skills.tracker import load_policy, make_env
+
+FORMAT = "hvc-fragments-v1"
+KEY_SIZE = 3 + 3 + 12
+
+
+def pose_key(env) -> np.ndarray:
+    """Feature key of the current state: velocimeter, world z in root frame, end effectors."""
+    s, d, h = env.sim.proprio_slices, env.sim.data, env.humanoid
+    rot = d.xmat[h.root_body].reshape(3, 3)
+    return np.concatenate([d.sensordata[h.sensor_velocimeter], rot[2], env.sim.end_effectors_egocentric().ravel()])
+
+
+@dataclasses.dataclass
+class Fragment:
+    id: int
+    skill: str  # skill name (zoo name or run folder name)
+    clip: str
+    index: int  # j: fragment j of the clip
+    start_frame: int
+    length: int
+    tau_start: float
+    tau_end: float
+    start_key: list
+    end_key: list
+    copy: int = 0
+    rollout_reward: float = 0.0  # mean tracking reward over the measuring roll-out
+
+
+def build_fragments(skills: list[str | Path], length: int = 3, duplicate: int = 1) -> dict:
+    """Cut every single-clip skill into fragments; returns the library as a plain dict."""
+    if length < 1 or duplicate < 1:
+        raise ValueError(f"length and duplicate must be ≥ 1, got {length}, {duplicate}")
+    frags: list[Fragment] = []
+    skill_rows = []
+    for target in skills:
+        ckpt = resolve_checkpoint(target)
+        policy, cfg = load_policy(ckpt)
+        if cfg["controller"] != "clip":
+            raise ValueError(f"{ckpt}: fragments are cut from single-clip skills, this is a {cfg['controller']!r} controller")
+        env = make_env(cfg, "all")
+        env.start_frames = np.arange(env.num_start_frames)
+        name = Path(target).stem if Path(target).is_file() else Path(target).name
+        n_steps = env.clip.num_frames if env.clip.cyclic else env.clip.num_frames - 1
+        count = n_steps // length
+        skill_rows.append({"skill": name, "clip": cfg["clip"], "checkpoint": str(ckpt), "fragments": count})
+        for j in range(count):
+            obs = env.reset(start_frame=j * length)
+            start_key = pose_key(env)
+            rewards = []
+            for _ in range(length):
+                with torch.no_grad():
+                    a = policy(torch.as_tensor(obs)).numpy()
+                res = env.step(a)
+                rewards.append(res.reward)
+                obs = res.observation
+                if res.done:
+                    break
+            end_key = pose_key(env)
+            for c in range(duplicate):
+                frags.append(Fragment(len(frags), name, cfg["clip"], j, j * length, length,
+                                      j * length / n_steps, (j + 1) * length / n_steps,
+                                      start_key.round(5).tolist(), end_key.round(5).tolist(), c,
+                                      float(np.mean(rewards))))
+    return {"format": FORMAT, "length": length, "duplicate": duplicate, "key_size": KEY_SIZE,
+            "skills": skill_rows, "fragments": [dataclasses.asdict(f) for f in frags]}
+
+
+def save_fragments(path: str | Path, lib: dict) -> None:
+    write_json_atomic(path, lib)
+
+
+def load_fragments(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: fragment library not found")
+    try:
+        lib = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    if lib.get("format") != FORMAT:
+        raise ValueError(f"{path}: field 'format' is {lib.get('format')!r}, expected {FORMAT!r}")
+    return lib
+
+
+def fragment_counts(lib: dict) -> dict:
+    per_clip: dict[str, int] = {}
+    for f in lib["fragments"]:
+        per_clip[f["clip"]] = per_clip.get(f["clip"], 0) + 1
+    return {"per_clip": per_clip, "total": len(lib["fragments"]), "length": lib["length"],
+            "duplicate": lib["duplicate"]}
+
+
+def fragment_keys(lib: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(start keys, end keys) as arrays (n_fragments, KEY_SIZE)."""
+    return (np.array([f["start_key"] for f in lib["fragments"]]), np.array([f["end_key"] for f in lib["fragments"]]))

@@ -1,0 +1,304 @@
+"""Training and evaluating a single-clip tracking skill (and the controller varieties that
+share its learner): config, environment factory, reference data, evaluation, the loop
+with metrics, checkpoints and resume."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hvc_core.io import write_json_atomic
+from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from hvc_core.runs.metrics import MetricsWriter
+from hvc_core.skills.learner import LearnerConfig, TrackingLearner
+from hvc_core.skills.networks import GaussianPolicy
+from hvc_core.tracking.env import TrackingConfig, TrackingEnv
+from hvc_core.training.system import ActorLearnerSystem, SystemConfig
+
+CONTROLLERS = ("clip", "steerable", "switching")
+# Keys that may differ on --resume: budget and resources, not the experiment.
+RESUMABLE_CHANGES = {"steps", "system.actors", "eval_every", "checkpoint_every", "log_every", "eval_episodes"}
+
+
+@dataclasses.dataclass(frozen=True)
+class SkillConfig:
+    controller: str = "clip"
+    clip: str = ""
+    library: str = ""  # empty: the shipped library
+    transitions: str = ""  # switching controller: the transition-graph file
+    steps: int = 200_000  # env steps to train for
+    seed: int = 0
+    held_out_every: int = 5  # every k-th start frame is held out for evaluation
+    eval_every: int = 20_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 20_000
+    log_every: int = 2_000
+    keep_checkpoints: int = 3
+    learner: LearnerConfig = LearnerConfig()
+    system: SystemConfig = SystemConfig()
+    tracking: TrackingConfig = TrackingConfig()
+
+
+def config_to_dict(cfg) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(d: dict) -> SkillConfig:
+    from hvc_core.tracking.reward import RewardConfig
+    d = dict(d)
+    d["learner"] = LearnerConfig(**{**d.get("learner", {}), "hidden": tuple(d.get("learner", {}).get("hidden", (512, 256)))})
+    d["system"] = SystemConfig(**d.get("system", {}))
+    tr = dict(d.get("tracking", {}))
+    tr["reward"] = RewardConfig(**tr.get("reward", {}))
+    d["tracking"] = TrackingConfig(**tr)
+    return SkillConfig(**d)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(a: dict, b: dict) -> list[str]:
+    fa, fb = _flatten(a), _flatten(b)
+    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
+# --- environments --------------------------------------------------------------------------
+def _library(cfg_library: str):
+    from hvc_core.mocap.library import DEFAULT_LIBRARY, load_library
+    return load_library(cfg_library or DEFAULT_LIBRARY)
+
+
+def make_env(cfg_dict: dict, split: str = "train", seed: int = 0):
+    """The training (or held-out evaluation) environment of a skill config (picklable args)."""
+    cfg = config_from_dict(cfg_dict)
+    lib = _library(cfg.library)
+    if cfg.controller == "clip":
+        if cfg.clip not in lib:
+            raise KeyError(f"clip {cfg.clip!r} is not in the library (have: {', '.join(sorted(lib))})")
+        env = TrackingEnv(lib[cfg.clip], cfg.tracking, seed=seed)
+        starts = np.arange(env.num_start_frames)
+        held = starts[starts % cfg.held_out_every == cfg.held_out_every // 2]
+        if split != "all":
+            env.start_frames = held if split == "eval" else np.setdiff1d(starts, held)
+        return env
+    from hvc_core.skills.controllers import make_controller_env
+    return make_controller_env(cfg, lib, split, seed)
+
+
+def make_policy(cfg_dict: dict, obs_size: int, action_size: int) -> GaussianPolicy:
+    lc = config_from_dict(cfg_dict).learner
+    return GaussianPolicy(obs_size, action_size, lc.hidden, lc.sigma)
+
+
+class _PolicyFactory:
+    """Picklable policy constructor for the actors."""
+
+    def __init__(self, cfg_dict):
+        self.cfg_dict = cfg_dict
+
+    def __call__(self, obs_size, action_size):
+        return make_policy(self.cfg_dict, obs_size, action_size)
+
+
+def reference_dataset(env) -> tuple[np.ndarray, np.ndarray]:
+    """Reference observations s*_t and next-pose actions a*_{t+1} for pre-training and
+    observation statistics."""
+    return env.reference_dataset()
+
+
+# --- evaluation ----------------------------------------------------------------------------
+def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
+    """Mean fraction tracked, per-step reward and energies over held-out starts."""
+    starts = list(env.start_frames)
+    fracs, rewards, lengths, energies, logs = [], [], [], {}, []
+    for i in range(episodes):
+        obs = env.reset(start_frame=int(starts[i % len(starts)]))
+        ep_r, n, budget = [], 0, env.episode_budget
+        ep_log = {"start_frame": int(env.start_frame), "rewards": [], "energies": [], "qpos": []}
+        while True:
+            with torch.no_grad():
+                o = torch.as_tensor(obs)
+                a = policy(o) if deterministic else policy.sample(o)
+            res = env.step(a.numpy())
+            n += 1
+            ep_r.append(res.reward)
+            for k, v in res.energies.items():
+                energies.setdefault(k, []).append(v)
+            if record:
+                ep_log["rewards"].append(res.reward)
+                ep_log["energies"].append(res.energies)
+                ep_log["qpos"].append(env.sim.data.qpos.tolist())
+            obs = res.observation
+            if res.done:
+                break
+        fracs.append(min(1.0, n / max(budget, 1)))
+        rewards.append(float(np.mean(ep_r)))
+        lengths.append(n)
+        logs.append(ep_log)
+    out = {"episodes": episodes, "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
+           "episode_length": float(np.mean(lengths)),
+           **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()}}
+    if record:
+        out["logs"] = logs
+    return out
+
+
+# --- the training loop ---------------------------------------------------------------------
+class SkillTrainer:
+    """`hvc train-ll`: pre-train, then actor–learner RL with metrics, evaluation and
+    checkpoints in a run folder; resumable."""
+
+    def __init__(self, cfg: SkillConfig, run_dir: str | Path, resume: bool = False, serial: bool = False,
+                 ray_address: str | None = None, progress: bool = True):
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.cfg_dict = config_to_dict(cfg)
+        self.progress = progress
+        existing = latest_checkpoint(self.run_dir) if resume else None
+        if not resume and (self.run_dir / "checkpoints").exists() and any((self.run_dir / "checkpoints").iterdir()):
+            raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
+        if existing is not None:
+            diffs = [k for k in config_differences(existing[1]["config"], self.cfg_dict) if k not in RESUMABLE_CHANGES]
+            if diffs:
+                raise CheckpointError(f"{existing[0]}: config differs from the checkpoint's in {diffs}; "
+                                      "resume with the same config")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.run_dir / "config.json", {"kind": "skill", **self.cfg_dict})
+        torch.set_num_threads(1)
+        self.eval_env = make_env(self.cfg_dict, "eval", seed=cfg.seed + 999)
+        obs_size, act_size = self.eval_env.observation_size, self.eval_env.action_size
+        ref_obs, ref_act = reference_dataset(self.eval_env)
+        self.learner = TrackingLearner(obs_size, act_size, cfg.learner, ref_obs.mean(0), ref_obs.std(0), seed=cfg.seed)
+        self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
+                         "wall_seconds": 0.0}
+        self.pretrain_nll = None
+        replay_state = None
+        if existing is not None:
+            data = existing[1]
+            self.learner.load_state(data["learner"])
+            self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
+            replay_state = data.get("replay")
+        else:
+            self.pretrain_nll = self.learner.pretrain(ref_obs, ref_act)
+        self.system = ActorLearnerSystem(cfg.system, make_env, (self.cfg_dict, "train"), _PolicyFactory(self.cfg_dict),
+                                         self.learner, cfg.learner.unroll, cfg.learner.gamma, obs_size, act_size,
+                                         seed=cfg.seed + self.counters["env_steps"], serial=serial,
+                                         ray_address=ray_address)
+        if replay_state is not None:
+            self.system.replay.load_state({"data": {k: v.numpy() for k, v in replay_state["data"].items()},
+                                           **{k: int(replay_state[k]) for k in ("size", "cursor", "added")}})
+        self.system.env_steps = self.counters["env_steps"]
+        self.metrics = MetricsWriter(self.run_dir)
+        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+
+    def checkpoint(self) -> Path:
+        rs = self.system.replay.state()
+        payload = {"learner": self.learner.state(),
+                   "counters": dict(self.counters),
+                   "replay": {"data": {k: torch.from_numpy(v) for k, v in rs["data"].items()},
+                              "size": rs["size"], "cursor": rs["cursor"], "added": rs["added"]},
+                   "obs_size": self.eval_env.observation_size, "action_size": self.eval_env.action_size,
+                   "learner_steps": self.system.learner_transitions}
+        return save_checkpoint(self.run_dir, self.system.learner_transitions, payload, self.cfg_dict,
+                               keep=self.cfg.keep_checkpoints)
+
+    def evaluate(self) -> dict:
+        res = evaluate(self.learner.policy, self.eval_env, self.cfg.eval_episodes)
+        row = {"learner_steps": self.system.learner_transitions, "env_steps": self.counters["env_steps"], **res}
+        self.evals.write(row)
+        self.metrics.write({"learner_steps": row["learner_steps"], "eval_fraction_tracked": res["fraction_tracked"],
+                            "eval_mean_reward": res["mean_reward"]})
+        return res
+
+    def train(self) -> dict:
+        from tqdm import tqdm
+        cfg, c, sysm = self.cfg, self.counters, self.system
+        bar = tqdm(total=cfg.steps, initial=min(c["env_steps"], cfg.steps), unit="step", desc="train-ll",
+                   disable=not self.progress, dynamic_ncols=True)
+        window = {"episodes": [], "losses": [], "env_steps": 0, "actor_s": 0.0, "t0": time.perf_counter(),
+                  "lt0": sysm.learner_transitions, "pulls": 0}
+        t_start = time.perf_counter() - c["wall_seconds"]
+        if self.pretrain_nll is not None:
+            self.metrics.write({"learner_steps": 0, "pretrain_nll": self.pretrain_nll})
+        while c["env_steps"] < cfg.steps:
+            out = sysm.iterate()
+            c["env_steps"] = sysm.env_steps
+            c["episodes"] += len(out["episodes"])
+            window["episodes"] += out["episodes"]
+            window["losses"] += out["losses"]
+            window["env_steps"] += out["env_steps"]
+            window["actor_s"] += out["actor_seconds"]
+            window["pulls"] = out["actor_pulls"]
+            bar.update(out["env_steps"])
+            if c["env_steps"] - c["last_log"] >= cfg.log_every:
+                self._log(window, bar)
+                c["last_log"] = c["env_steps"]
+            if c["env_steps"] - c["last_eval"] >= cfg.eval_every:
+                res = self.evaluate()
+                c["last_eval"] = c["env_steps"]
+                bar.set_postfix(eval_tracked=f"{res['fraction_tracked']:.2f}", eval_r=f"{res['mean_reward']:.2f}")
+            if c["env_steps"] - c["last_ckpt"] >= cfg.checkpoint_every:
+                c["wall_seconds"] = time.perf_counter() - t_start
+                c["last_ckpt"] = c["env_steps"]
+                self.checkpoint()
+        bar.close()
+        res = self.evaluate()
+        c["last_eval"] = c["last_ckpt"] = c["env_steps"]
+        c["wall_seconds"] = time.perf_counter() - t_start
+        self.checkpoint()
+        return {"env_steps": c["env_steps"], "learner_steps": sysm.learner_transitions,
+                "wall_seconds": c["wall_seconds"], **res}
+
+    def _log(self, w: dict, bar) -> None:
+        now = time.perf_counter()
+        eps, losses = w["episodes"], w["losses"]
+        row = {"learner_steps": self.system.learner_transitions, "env_steps": self.counters["env_steps"],
+               "episodes": self.counters["episodes"]}
+        if eps:
+            for k in eps[0]:
+                row[k if k.startswith("energy_") else f"episode_{k}" if k in ("return", "length") else k] = \
+                    float(np.mean([e[k] for e in eps]))
+        if losses:
+            for k in losses[0]:
+                row[k] = float(np.mean([x[k] for x in losses]))
+        dt = max(now - w["t0"], 1e-9)
+        row["actor_env_steps_per_s"] = w["env_steps"] / max(w["actor_s"], 1e-9) * max(1, self.cfg.system.actors) \
+            if self.system.mode == "ray" else w["env_steps"] / max(w["actor_s"], 1e-9)
+        row["env_steps_per_s"] = w["env_steps"] / dt
+        row["learner_transitions_per_s"] = (self.system.learner_transitions - w["lt0"]) / dt
+        row["replay_size"] = self.system.replay.size
+        row["actor_param_pulls"] = w["pulls"]
+        self.metrics.write(row)
+        if "reward_mean" in row:
+            bar.set_postfix_str(f"r={row['reward_mean']:.2f} tracked={row.get('fraction_tracked', 0):.2f} "
+                                f"{row['env_steps_per_s']:.0f} env/s {row['learner_transitions_per_s']:.0f} lt/s")
+        w.update(episodes=[], losses=[], env_steps=0, actor_s=0.0, t0=now, lt0=self.system.learner_transitions)
+
+    def close(self) -> None:
+        self.system.close()
+        self.metrics.close()
+        self.evals.close()
+
+
+def load_policy(checkpoint_path: str | Path) -> tuple[GaussianPolicy, dict]:
+    """Rebuild a skill's policy from a checkpoint alone (config JSON + weights)."""
+    data = load_checkpoint(checkpoint_path)
+    cfg = data["config"]
+    policy = make_policy(cfg, int(data["obs_size"]), int(data["action_size"]))
+    try:
+        policy.load_state_dict(data["learner"]["policy"])
+    except (RuntimeError, KeyError) as e:
+        raise CheckpointError(f"{checkpoint_path}: policy weights do not match its config ({str(e)[:160]})") from None
+    policy.requires_grad_(False)
+    return policy, cfg

@@ -1,0 +1,33 @@
+"""The shipped skill zoo: small policy-only checkpoints trained by hvc's own trainer."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from hvc_core.io import atomic_path
+from hvc_core.runs.checkpoint import FORMAT, load_checkpoint, resolve_checkpoint
+
+ZOO_DIR = Path(__file__).resolve().parent.parent / "data" / "skills"
+# The paper's standard four behaviours and the clips that provide them.
+STANDARD_SKILLS = {"stand": "77_02", "run": "09_04", "left_turn": "16_41", "right_turn": "16_49"}
+
+
+def zoo_entries() -> list[tuple[str, Path]]:
+    if not ZOO_DIR.is_dir():
+        return []
+    return [(p.stem, p) for p in sorted(ZOO_DIR.glob("*.pt"))]
+
+
+def export_skill(run_or_checkpoint: str | Path, name: str, out_dir: Path = ZOO_DIR) -> Path:
+    """Write the policy of a run's latest checkpoint (no replay, no optimizers) to the zoo."""
+    src = resolve_checkpoint(run_or_checkpoint)
+    data = load_checkpoint(src)
+    small = {"format": FORMAT, "config_json": data["config_json"], "obs_size": data["obs_size"],
+             "action_size": data["action_size"], "learner_steps": data["learner_steps"],
+             "counters": data["counters"], "learner": {"policy": data["learner"]["policy"]},
+             "source_run": str(Path(run_or_checkpoint).name)}
+    path = Path(out_dir) / f"{name}.pt"
+    with atomic_path(path) as tmp:
+        torch.save(small, tmp)
+    return path

@@ -1,0 +1,156 @@
+"""Actors → replay → learner, with actors pulling parameters from a variable source.
+
+`ActorLearnerSystem.iterate()` gathers finished trajectories from the actor pool, inserts
+them into replay, runs the learner for the configured replay ratio and publishes
+parameters. The pool is either in-process (serial, for tests and debugging) or Ray actors
+(the default: a local Ray sized to the machine, or an existing cluster by address); the
+Actor, replay and learner code is the same in both.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Callable
+
+import numpy as np
+
+from hvc_core.rl.replay import TrajectoryReplay
+from hvc_core.training.actor import Actor, VariableSource
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemConfig:
+    actors: int = 1
+    replay_capacity: int = 4000  # trajectories
+    min_replay: int = 64  # trajectories before the learner starts
+    updates_per_trajectory: float = 0.5
+    pull_every: int = 10  # trajectories an actor writes between parameter pulls
+    publish_every: int = 10  # learner updates between publishing parameters
+    trajectories_per_call: int = 4  # trajectories an actor writes per collect call
+
+
+class _RemoteSource:
+    """What a Ray actor holds to pull parameters from the variable-source actor."""
+
+    def __init__(self, handle):
+        self.handle = handle
+
+    def get(self, have_version):
+        import ray
+        return ray.get(self.handle.get.remote(have_version))
+
+
+class SerialPool:
+    def __init__(self, n, make_actor):
+        self.source = VariableSource()
+        self.actors = [make_actor(i, self.source) for i in range(n)]
+        self._next = 0
+
+    def publish(self, version, params):
+        self.source.set(version, params)
+
+    def gather(self, per_call):
+        a = self.actors[self._next]
+        self._next = (self._next + 1) % len(self.actors)
+        return [a.collect(per_call)]
+
+    def close(self):
+        pass
+
+
+class RayPool:
+    def __init__(self, n, make_actor_args, actor_kwargs: dict, address: str | None):
+        import ray
+        if not ray.is_initialized():
+            ray.init(address=address, num_cpus=None if address else os.cpu_count(), include_dashboard=False,
+                     log_to_driver=False, ignore_reinit_error=True, configure_logging=False)
+        self.ray = ray
+        self.source_handle = ray.remote(num_cpus=0)(VariableSource).remote()
+        remote_actor = ray.remote(num_cpus=1)(Actor)
+        self.actors = [remote_actor.remote(*make_actor_args(i), source=_RemoteSource(self.source_handle),
+                                           **actor_kwargs) for i in range(n)]
+        self.pending: dict = {}
+        self._per_call = None
+
+    def publish(self, version, params):
+        self.ray.get(self.source_handle.set.remote(version, params))
+
+    def gather(self, per_call):
+        for a in self.actors:
+            if a not in self.pending.values():
+                self.pending[a.collect.remote(per_call)] = a
+        done, _ = self.ray.wait(list(self.pending), num_returns=1)
+        out = []
+        for ref in done:
+            actor = self.pending.pop(ref)
+            out.append(self.ray.get(ref))
+            self.pending[actor.collect.remote(per_call)] = actor
+        return out
+
+    def close(self):
+        for a in self.actors:
+            self.ray.kill(a)
+        self.ray.kill(self.source_handle)
+
+
+class ActorLearnerSystem:
+    def __init__(self, cfg: SystemConfig, env_fn: Callable, env_args: tuple, policy_fn: Callable, learner,
+                 unroll: int, gamma: float, obs_size: int, action_size: int, seed: int = 0,
+                 serial: bool = False, ray_address: str | None = None):
+        self.cfg, self.learner, self.unroll = cfg, learner, unroll
+        spec = {"obs": ((unroll + 1, obs_size), np.float32), "action": ((unroll, action_size), np.float32),
+                "reward": ((unroll,), np.float32), "discount": ((unroll,), np.float32),
+                "mask": ((unroll,), np.float32), "log_mu": ((unroll,), np.float32)}
+        self.replay = TrajectoryReplay(cfg.replay_capacity, spec, seed)
+        actor_args = lambda i: (env_fn, env_args, policy_fn, unroll, seed * 1000 + i + 1)  # noqa: E731
+        if serial:
+            self.pool = SerialPool(cfg.actors, lambda i, src: Actor(*actor_args(i), source=src,
+                                                                    pull_every=cfg.pull_every, gamma=gamma))
+        else:
+            self.pool = RayPool(cfg.actors, actor_args, {"pull_every": cfg.pull_every, "gamma": gamma}, ray_address)
+        self.mode = "serial" if serial else "ray"
+        self.env_steps = 0
+        self.updates_owed = 0.0
+        self.actor_seconds = 0.0
+        self.learner_seconds = 0.0
+        self.publish()
+
+    def publish(self) -> None:
+        params = {k: v.detach().clone() for k, v in self.learner.policy.state_dict().items()}
+        self.pool.publish(self.learner.steps, params)
+
+    @property
+    def learner_transitions(self) -> int:
+        """Transitions processed by the learner: updates × batch × unroll (the x-axis)."""
+        return self.learner.steps * self.learner.cfg.batch_size * self.unroll
+
+    def iterate(self) -> dict:
+        """One gather → insert → learn → publish round; returns what happened."""
+        results = self.pool.gather(self.cfg.trajectories_per_call)
+        episodes, steps, secs, pulls = [], 0, 0.0, 0
+        for r in results:
+            self.replay.add_many(r["trajectories"])
+            episodes += r["episodes"]
+            steps += r["env_steps"]
+            secs += r["seconds"]
+            pulls = max(pulls, r["pulls"])
+            self.updates_owed += self.cfg.updates_per_trajectory * len(r["trajectories"])
+        self.env_steps += steps
+        self.actor_seconds += secs
+        losses = []
+        t0 = time.perf_counter()
+        if self.replay.size >= self.cfg.min_replay:
+            while self.updates_owed >= 1.0:
+                losses.append(self.learner.update(self.replay.sample(self.learner.cfg.batch_size)))
+                self.updates_owed -= 1.0
+                if self.learner.steps % self.cfg.publish_every == 0:
+                    self.publish()
+        else:
+            self.updates_owed = 0.0
+        self.learner_seconds += time.perf_counter() - t0
+        return {"episodes": episodes, "env_steps": steps, "actor_seconds": secs, "losses": losses,
+                "actor_pulls": pulls}
+
+    def close(self) -> None:
+        self.pool.close()
