@@ -138,6 +138,8 @@ def cmd_train_ll(args) -> int:
     cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.library or "",
                       transitions=args.transitions or "", steps=args.steps, seed=args.seed)
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
+    if args.eta is not None:
+        cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
     if args.eval_every:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
                                   log_every=max(100, args.eval_every // 10))
@@ -221,6 +223,22 @@ def cmd_fragments_list(args) -> int:
     return 0
 
 
+def cmd_app(args) -> int:
+    import os
+    import subprocess
+    app = Path(__file__).resolve().parent.parent / "app" / "main.py"
+    if not app.is_file():
+        raise CliError(f"{app}: dashboard not found (run hvc from a checkout of the repository)")
+    runs = Path(args.runs).resolve()
+    if not runs.is_dir():
+        raise CliError(f"{runs}: runs folder not found")
+    cmd = [sys.executable, "-m", "streamlit", "run", str(app), "--server.address", args.address,
+           "--server.port", str(args.port), "--server.headless", "true", "--browser.gatherUsageStats", "false",
+           "--", "--runs", str(runs)]
+    print(f"hvc dashboard on http://{args.address}:{args.port} (runs: {runs})", flush=True)
+    return subprocess.call(cmd, env=dict(os.environ, HVC_RUNS_DIR=str(runs)))
+
+
 def cmd_demo(args) -> int:
     """The main job on the embedded default: the shipped clip library and the env benchmark."""
     from hvc_core.mocap.library import DEFAULT_LIBRARY
@@ -228,6 +246,17 @@ def cmd_demo(args) -> int:
     cmd_mocap_list(argparse.Namespace(library=str(DEFAULT_LIBRARY), json=False))
     print("\n== hvc bench env ==")
     return cmd_bench_env(argparse.Namespace(steps=args.steps, vision_steps=args.vision_steps, seed=0, json=False))
+
+
+def cmd_bench_train(args) -> int:
+    from hvc_core.bench.train_bench import bench_train
+    res = bench_train(ray_seconds=args.ray_seconds)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        for k, v in res.items():
+            print(f"{k:34s} {v:.3f}" if isinstance(v, float) else f"{k:34s} {v}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -269,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--library", help="clip library (default: the shipped one)")
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
+    tll.add_argument("--eta", type=float, help="KL weight η of eq. 3 (default: the config's)")
     tll.add_argument("--seed", type=int, default=0)
     tll.add_argument("--json", action="store_true")
     tll.set_defaults(func=cmd_train_ll)
@@ -294,6 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--json", action="store_true")
     fl.set_defaults(func=cmd_fragments_list)
 
+    app = sub.add_parser("app", help="start the Streamlit dashboard (bound to 127.0.0.1 unless asked)")
+    app.add_argument("--port", type=int, default=8501)
+    app.add_argument("--runs", default="runs", help="runs folder to show (default: runs)")
+    app.add_argument("--address", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 exposes it)")
+    app.set_defaults(func=cmd_app)
+
     demo = sub.add_parser("demo", help="main job on the shipped defaults: clip table and env benchmark")
     demo.add_argument("--steps", type=int, default=1000)
     demo.add_argument("--vision-steps", type=int, default=100)
@@ -307,6 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     benv.add_argument("--seed", type=int, default=0)
     benv.add_argument("--json", action="store_true")
     benv.set_defaults(func=cmd_bench_env)
+    btr = bsub.add_parser("train", help="actor env steps/s vs learner transitions/s, and Ray scaling 2 vs 1 actors")
+    btr.add_argument("--ray-seconds", type=float, default=12.0, help="seconds per Ray throughput measurement")
+    btr.add_argument("--json", action="store_true")
+    btr.set_defaults(func=cmd_bench_train)
     return p
 
 

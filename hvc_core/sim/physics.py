@@ -33,6 +33,17 @@ class HumanoidSim:
         self.proprio_size = start
         mujoco.mj_forward(model, self.data)
 
+    # Typical spread of each proprioceptive group in motion (used as a floor under the
+    # standard deviation of reference states when normalising policy inputs).
+    PROPRIO_SCALE = {"joints_pos": 0.3, "joints_vel": 3.0, "appendages_pos": 0.1, "velocimeter": 1.0,
+                     "gyro": 1.5, "accelerometer": 5.0, "world_zaxis": 0.2}
+
+    def proprio_scale(self) -> np.ndarray:
+        out = np.empty(self.proprio_size, np.float32)
+        for k, s in self.proprio_slices.items():
+            out[s] = self.PROPRIO_SCALE[k]
+        return out
+
     # --- state -----------------------------------------------------------------------------
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
         """Set the walker's generalized state (root + joints) and recompute derived quantities."""

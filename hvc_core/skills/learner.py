@@ -31,7 +31,8 @@ class LearnerConfig:
     batch_size: int = 32
     unroll: int = 10
     target_period: int = 500
-    pretrain_steps: int = 500
+    pretrain_steps: int = 1000
+    pretrain_episodes: int = 40  # noisy open-loop rollouts added to the reference states
     pretrain_lr: float = 1e-3
 
 

@@ -118,6 +118,15 @@ def reference_dataset(env) -> tuple[np.ndarray, np.ndarray]:
     return env.reference_dataset()
 
 
+def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and spread for input normalisation: reference-state statistics, with the spread
+    floored at each group's typical scale in motion (reference states of a near-static clip
+    vary far less than the states a policy visits)."""
+    floor = np.full(env.observation_size, 0.3, np.float32)  # time and controller inputs
+    floor[: env.sim.proprio_size] = env.sim.proprio_scale()
+    return ref_obs.mean(0), np.maximum(ref_obs.std(0), floor)
+
+
 # --- evaluation ----------------------------------------------------------------------------
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts."""
@@ -179,7 +188,8 @@ class SkillTrainer:
         self.eval_env = make_env(self.cfg_dict, "eval", seed=cfg.seed + 999)
         obs_size, act_size = self.eval_env.observation_size, self.eval_env.action_size
         ref_obs, ref_act = reference_dataset(self.eval_env)
-        self.learner = TrackingLearner(obs_size, act_size, cfg.learner, ref_obs.mean(0), ref_obs.std(0), seed=cfg.seed)
+        self.learner = TrackingLearner(obs_size, act_size, cfg.learner, *observation_stats(self.eval_env, ref_obs),
+                                       seed=cfg.seed)
         self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
                          "wall_seconds": 0.0}
         self.pretrain_nll = None
@@ -190,7 +200,8 @@ class SkillTrainer:
             self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
             replay_state = data.get("replay")
         else:
-            self.pretrain_nll = self.learner.pretrain(ref_obs, ref_act)
+            p_obs, p_act = self.eval_env.perturbed_dataset(cfg.learner.pretrain_episodes, cfg.learner.sigma, cfg.seed)
+            self.pretrain_nll = self.learner.pretrain(np.concatenate([ref_obs, p_obs]), np.concatenate([ref_act, p_act]))
         self.system = ActorLearnerSystem(cfg.system, make_env, (self.cfg_dict, "train"), _PolicyFactory(self.cfg_dict),
                                          self.learner, cfg.learner.unroll, cfg.learner.gamma, obs_size, act_size,
                                          seed=cfg.seed + self.counters["env_steps"], serial=serial,

@@ -134,6 +134,23 @@ class TrackingEnv:
             act.append(self.humanoid.pose_to_ctrl(self.reference_qpos(f + 1)[self.humanoid.joint_qpos]))
         return np.array(obs), np.array(act, np.float32)
 
+    def perturbed_dataset(self, episodes: int, noise: float = 0.1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """States visited by the noisy open-loop reference (a*_{t+1} + σ·ε), labelled with a*_{t+1}:
+        pre-training data that covers the neighbourhood of the reference, not just its states."""
+        rng = np.random.default_rng(seed)
+        obs, act = [], []
+        for _ in range(episodes):
+            o = self.reset()
+            while True:
+                target = self.humanoid.pose_to_ctrl(self.reference_qpos(self.frame + 1)[self.humanoid.joint_qpos])
+                obs.append(o)
+                act.append(target)
+                res = self.step(target + noise * rng.normal(size=self.action_size))
+                o = res.observation
+                if res.done:
+                    break
+        return np.array(obs), np.array(act, np.float32)
+
     @property
     def episode_budget(self) -> int:
         """Steps from the episode's start to its end (denominator of fraction tracked)."""

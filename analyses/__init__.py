@@ -1,0 +1,1 @@
+"""Analyses: plain functions over run folders and skills, shared by the app, the CLI and reports."""
