@@ -240,12 +240,38 @@ def cmd_app(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The main job on the embedded default: the shipped clip library and the env benchmark."""
+    """The main job on the embedded default: clip library, env benchmark, shipped skills
+    evaluated, fragment library built, a rollout video, and how to open the dashboard."""
     from hvc_core.mocap.library import DEFAULT_LIBRARY
+    from hvc_core.skills.zoo import STANDARD_SKILLS, ZOO_DIR, zoo_entries
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     print(f"== shipped clip library ({DEFAULT_LIBRARY.name}) ==")
     cmd_mocap_list(argparse.Namespace(library=str(DEFAULT_LIBRARY), json=False))
     print("\n== hvc bench env ==")
-    return cmd_bench_env(argparse.Namespace(steps=args.steps, vision_steps=args.vision_steps, seed=0, json=False))
+    cmd_bench_env(argparse.Namespace(steps=args.steps, vision_steps=args.vision_steps, seed=0, json=False))
+    zoo = dict(zoo_entries())
+    if not zoo:
+        print(f"\n(no shipped skills in {ZOO_DIR})")
+        return 0
+    print("\n== shipped skills, held-out start times (hvc eval-ll --zoo) ==")
+    cmd_eval_ll(argparse.Namespace(zoo=True, target=None, episodes=args.episodes, seed=0, json=False))
+    clips = [zoo[n] for n in STANDARD_SKILLS if n in zoo]
+    print("\n== control fragments (hvc fragments build) ==")
+    cmd_fragments_build(argparse.Namespace(skills=[str(p) for p in clips], length=3, duplicate=1,
+                                           out=str(out / "fragments.json"), json=False))
+    if "run" in zoo:
+        from analyses.skills import rollout
+        from hvc_core.mocap.playback import write_video
+        import numpy as np
+        r = rollout(zoo["run"], 0, max_steps=90)
+        frames = [np.concatenate([a, b], axis=1) for a, b in zip(r["reference_frames"], r["physics_frames"])]
+        write_video(out / "run_rollout.mp4", frames, r["clip"].frame_rate)
+        print(f"\nrollout video (reference | physics) of the run skill: {out / 'run_rollout.mp4'} "
+              f"({r['steps']} steps{', fell' if r['fell'] else ''})")
+    print("\nOpen the dashboard with:  .venv/bin/hvc app   (then http://127.0.0.1:8501)")
+    return 0
 
 
 def cmd_bench_train(args) -> int:
@@ -333,6 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="main job on the shipped defaults: clip table and env benchmark")
     demo.add_argument("--steps", type=int, default=1000)
     demo.add_argument("--vision-steps", type=int, default=100)
+    demo.add_argument("--episodes", type=int, default=5, help="evaluation episodes per shipped skill")
+    demo.add_argument("--out", default="runs/demo", help="where the fragment library and video go")
     demo.set_defaults(func=cmd_demo)
 
     bench = sub.add_parser("bench", help="throughput benchmarks (ratios measured in one run)")

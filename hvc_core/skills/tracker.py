@@ -175,6 +175,9 @@ class SkillTrainer:
         self.cfg_dict = config_to_dict(cfg)
         self.progress = progress
         existing = latest_checkpoint(self.run_dir) if resume else None
+        if resume:  # a process killed mid-write leaves its temp file behind; the rename never happened
+            for stale in (self.run_dir / "checkpoints").glob(".ckpt_*.tmp.pt"):
+                stale.unlink()
         if not resume and (self.run_dir / "checkpoints").exists() and any((self.run_dir / "checkpoints").iterdir()):
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:

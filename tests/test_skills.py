@@ -1,0 +1,159 @@
+"""Controllers, fragments and the skill CLI."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hvc_core.cli import main
+from hvc_core.skills.controllers import STEER_RANGE, SteerableEnv, SwitchingEnv, load_transitions, DEFAULT_TRANSITIONS
+from hvc_core.skills.learner import LearnerConfig
+from hvc_core.skills.tracker import SkillConfig, SkillTrainer
+from hvc_core.tracking.env import TrackingConfig
+from hvc_core.tracking.reward import tracking_reward
+from hvc_core.training.system import SystemConfig
+from scipy.spatial.transform import Rotation
+
+TINY = dict(steps=200, eval_every=200, checkpoint_every=200, log_every=100, eval_episodes=1,
+            learner=LearnerConfig(hidden=(32, 32), pretrain_steps=10, pretrain_episodes=1, batch_size=4),
+            system=SystemConfig(min_replay=4, replay_capacity=100))
+
+
+@pytest.fixture(scope="module")
+def skill_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("skills")
+    for clip in ("09_04", "77_02"):
+        tr = SkillTrainer(SkillConfig(clip=clip, **TINY), root / clip, serial=True, progress=False)
+        tr.train()
+        tr.close()
+    return root
+
+
+def _yaw(q):
+    f = Rotation.from_quat(q[[4, 5, 6, 3]]).apply([0, 0, 1.0])
+    return np.arctan2(f[1], f[0])
+
+
+def test_steerable_reference_turns_at_the_commanded_rate(shipped_library):
+    env = SteerableEnv(shipped_library["09_04"], TrackingConfig(), seed=0)
+    env.fixed_steering = 1.0
+    obs = env.reset(start_frame=0)
+    assert obs[-1] == pytest.approx(1.0 / STEER_RANGE)
+    dt = 1 / env.clip.frame_rate
+    n = env.clip.num_frames
+    turned = np.unwrap([_yaw(env.ref.qpos[i]) for i in range(0, 2 * n)])
+    assert turned[n] - turned[0] == pytest.approx(1.0 * env.turn_rate_per_unit * n * dt, rel=0.1)
+    # joint angles are the clip's, untouched
+    assert np.allclose(env.ref.qpos[:n, 7:], env.clip.qpos[:, 7:])
+    # starting in the reference state tracks perfectly
+    r, _ = tracking_reward(env.walker_features(), env.reference_features(env.frame))
+    assert r == pytest.approx(1.0, abs=1e-4)
+    env.fixed_steering = 0.0
+    env.reset(0)
+    straight = np.unwrap([_yaw(env.ref.qpos[i]) for i in range(0, 2 * n)])
+    assert abs(straight[n] - straight[0]) < 0.05
+
+
+def test_steerable_needs_a_gait_cycle(shipped_library):
+    with pytest.raises(ValueError, match="needs a cyclic clip"):
+        SteerableEnv(shipped_library["77_02"], TrackingConfig())
+
+
+def test_switching_follows_the_transition_graph(shipped_library):
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=3)
+    seen = set()
+    for _ in range(10):
+        obs = env.reset()
+        seq = env.sequence
+        for a, b in zip(seq, seq[1:]):
+            assert graph["transitions"][a].get(b, 0) > 0, (a, b)
+            seen.add((a, b))
+        one_hot = obs[-len(env.behaviours):]
+        assert one_hot.sum() == 1 and env.behaviours[int(one_hot.argmax())] == seq[0]
+        # segments continue each other: no jump in root position between frames
+        jumps = np.linalg.norm(np.diff(env.ref.qpos[:, :2], axis=0), axis=1)
+        assert jumps.max() < 0.3
+    assert len(seen) >= 4
+
+
+def test_transition_file_errors(tmp_path):
+    bad = tmp_path / "g.json"
+    bad.write_text('{"behaviours": {"a": "09_04"}, "transitions": {"a": {"b": 1}}}')
+    with pytest.raises(ValueError, match="transitions.a"):
+        load_transitions(bad)
+    bad.write_text('{"behaviours": {')
+    with pytest.raises(ValueError, match="g.json:1: not valid JSON"):
+        load_transitions(bad)
+
+
+def test_fragments_build_and_list(skill_runs, tmp_path, capsys):
+    out = tmp_path / "frags.json"
+    assert main(["fragments", "build", "--skills", str(skill_runs / "09_04"), str(skill_runs / "77_02"),
+                 "--length", "3", "--out", str(out), "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    # 09_04: a 24-frame cycle at the control rate → 8 fragments; 77_02: 86 steps → 28
+    assert counts["per_clip"] == {"09_04": 8, "77_02": 28} and counts["total"] == 36
+    lib = json.loads(out.read_text())
+    f = lib["fragments"][1]
+    assert f["tau_start"] == pytest.approx(3 / 24) and f["tau_end"] == pytest.approx(6 / 24)
+    assert len(f["start_key"]) == len(f["end_key"]) == 18
+    # redundant copies are added without retraining
+    assert main(["fragments", "build", "--skills", str(skill_runs / "09_04"), "--duplicate", "3", "--out",
+                 str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["total"] == 24
+    assert main(["fragments", "list", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["per_clip"] == {"09_04": 24}
+
+
+def test_fragment_start_key_is_the_reference_pose(skill_runs):
+    from hvc_core.skills.fragments import build_fragments
+    from hvc_core.skills.tracker import load_policy, make_env
+    from hvc_core.runs.checkpoint import resolve_checkpoint
+    lib = build_fragments([skill_runs / "09_04"], length=3)
+    _, cfg = load_policy(resolve_checkpoint(skill_runs / "09_04"))
+    env = make_env(cfg, "all")
+    env.reset(start_frame=6)
+    key = lib["fragments"][2]["start_key"]
+    assert np.allclose(key[3:6], env.sim.data.xmat[env.humanoid.root_body].reshape(3, 3)[2], atol=1e-4)
+    assert np.allclose(key[6:], env.sim.end_effectors_egocentric().ravel(), atol=1e-4)
+
+
+def test_eval_ll_json(skill_runs, capsys):
+    assert main(["eval-ll", str(skill_runs / "09_04"), "--episodes", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert {"clip", "episodes", "fraction_tracked", "mean_reward", "energy_qpos", "energy_ori"} <= set(res)
+    assert res["clip"] == "09_04" and res["episodes"] == 2 and 0 < res["fraction_tracked"] <= 1
+
+
+def test_eval_ll_missing_checkpoint(tmp_path, capsys):
+    assert main(["eval-ll", str(tmp_path / "nothing.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_zoo_export_and_eval_zoo(skill_runs, tmp_path, monkeypatch, capsys):
+    from hvc_core.skills import zoo
+    from hvc_core.runs.checkpoint import load_checkpoint
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+    p = zoo.export_skill(skill_runs / "09_04", "run", tmp_path / "zoo")
+    data = load_checkpoint(p)
+    assert "replay" not in data and "opt_actor" not in data["learner"]
+    assert p.stat().st_size < 200_000
+    zoo.export_skill(skill_runs / "77_02", "stand", tmp_path / "zoo")
+    assert main(["eval-ll", "--zoo", "--episodes", "1", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["skill"] for r in rows] == ["run", "stand"]
+    assert [r["clip"] for r in rows] == ["09_04", "77_02"]
+    assert all({"episodes", "fraction_tracked", "mean_reward", "energy_qvel"} <= set(r) for r in rows)
+
+
+def test_bench_train_json_keys():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "hvc_core", "bench", "train", "--json", "--ray-seconds", "3"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)
+    for k in ("actor_env_steps_per_s", "learner_transitions_per_s", "learner_over_actor", "scaling_2_over_1"):
+        assert res[k] > 0, k
+    assert res["learner_over_actor"] == pytest.approx(res["learner_transitions_per_s"] / res["actor_env_steps_per_s"])

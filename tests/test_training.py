@@ -1,0 +1,193 @@
+"""The actor–learner system: serial and through a real local Ray, checkpoints, resume,
+faults."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint
+from hvc_core.skills.learner import LearnerConfig
+from hvc_core.skills.tracker import SkillConfig, SkillTrainer, load_policy
+from hvc_core.training.system import SystemConfig
+
+SMALL = dict(steps=600, eval_every=300, checkpoint_every=300, log_every=100, eval_episodes=2,
+             learner=LearnerConfig(hidden=(64, 64), pretrain_steps=50, pretrain_episodes=2, batch_size=8),
+             system=SystemConfig(min_replay=8, replay_capacity=200))
+
+
+def _cfg(**kw):
+    return SkillConfig(clip="09_04", **{**SMALL, **kw})
+
+
+def test_serial_training_writes_run_folder(tmp_path):
+    tr = SkillTrainer(_cfg(), tmp_path / "run", serial=True, progress=False)
+    res = tr.train()
+    tr.close()
+    run = tmp_path / "run"
+    assert res["env_steps"] >= 600 and res["learner_steps"] > 0
+    assert json.loads((run / "config.json").read_text())["clip"] == "09_04"
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("reward_mean" in r and "energy_qpos" in r and "fraction_tracked" in r for r in rows)
+    assert all("learner_steps" in r for r in rows)
+    assert (run / "tb").is_dir() and any((run / "tb").iterdir())
+    evals = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines()]
+    assert evals and {"fraction_tracked", "mean_reward", "energy_ori"} <= set(evals[-1])
+    # learner steps = updates × batch × unroll
+    data = load_checkpoint(list_checkpoints(run)[-1])
+    assert data["learner_steps"] == data["learner"]["steps"] * 8 * 10
+
+
+def test_checkpoint_is_plain_and_rebuilds_policy_without_trainer(tmp_path):
+    tr = SkillTrainer(_cfg(steps=300), tmp_path / "run", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    ck = list_checkpoints(tmp_path / "run")[-1]
+    raw = torch.load(ck, weights_only=True)  # tensors and plain data only
+    cfg = json.loads(raw["config_json"])
+    assert cfg["clip"] == "09_04" and cfg["learner"]["hidden"] == [64, 64]
+    policy, _ = load_policy(ck)
+    obs = torch.zeros(raw["obs_size"])
+    assert policy(obs).shape == (56,)
+    assert torch.equal(policy.state_dict()["net.0.weight"], raw["learner"]["policy"]["net.0.weight"])
+
+
+def test_last_k_checkpoints_kept(tmp_path):
+    tr = SkillTrainer(_cfg(steps=1200, checkpoint_every=200, keep_checkpoints=2), tmp_path / "run", serial=True,
+                      progress=False)
+    tr.train()
+    tr.close()
+    assert len(list_checkpoints(tmp_path / "run")) == 2
+
+
+def test_resume_continues_and_refuses_other_config(tmp_path):
+    run = tmp_path / "run"
+    tr = SkillTrainer(_cfg(steps=300), run, serial=True, progress=False)
+    tr.train()
+    tr.close()
+    before = load_checkpoint(list_checkpoints(run)[-1])
+    with pytest.raises(CheckpointError, match="already has checkpoints"):
+        SkillTrainer(_cfg(steps=600), run, serial=True, progress=False)
+    tr = SkillTrainer(_cfg(steps=600), run, resume=True, serial=True, progress=False)
+    assert tr.counters["env_steps"] == before["counters"]["env_steps"]
+    assert tr.learner.steps == before["learner"]["steps"]
+    assert tr.system.replay.size == int(before["replay"]["size"])
+    assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"], before["learner"]["policy"]["net.0.weight"])
+    res = tr.train()
+    tr.close()
+    assert res["env_steps"] >= 600 and res["learner_steps"] > before["learner_steps"]
+    with pytest.raises(CheckpointError) as e:
+        SkillTrainer(_cfg(steps=900, learner=LearnerConfig(hidden=(32,), batch_size=8)), run, resume=True,
+                     serial=True, progress=False)
+    assert "learner.hidden" in str(e.value)
+
+
+def test_bad_checkpoints_get_clear_errors(tmp_path):
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        load_checkpoint(missing)
+    trunc = tmp_path / "trunc.pt"
+    tr = SkillTrainer(_cfg(steps=300), tmp_path / "run", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    good = list_checkpoints(tmp_path / "run")[-1]
+    trunc.write_bytes(good.read_bytes()[: good.stat().st_size // 3])
+    with pytest.raises(CheckpointError, match=f"{trunc}: not a readable hvc checkpoint"):
+        load_checkpoint(trunc)
+    other = tmp_path / "other.pt"
+    torch.save({"hello": torch.zeros(1)}, other)
+    with pytest.raises(CheckpointError, match="expected format"):
+        load_checkpoint(other)
+    # weights that do not match the config
+    data = torch.load(good, weights_only=True)
+    data["config_json"] = data["config_json"].replace('"hidden": [64, 64]', '"hidden": [32, 32]')
+    mism = tmp_path / "mismatch.pt"
+    torch.save(data, mism)
+    with pytest.raises(CheckpointError, match="do not match its config"):
+        load_policy(mism)
+
+
+def test_training_through_local_ray(tmp_path):
+    """A real local Ray: replay fills, the learner steps, actors receive new parameters."""
+    cfg = _cfg(steps=800, system=SystemConfig(actors=2, min_replay=8, replay_capacity=200, pull_every=2,
+                                              publish_every=2, trajectories_per_call=2))
+    tr = SkillTrainer(cfg, tmp_path / "run", serial=False, progress=False)
+    try:
+        assert tr.system.mode == "ray"
+        pulls = 0
+        versions = set()
+        while tr.system.env_steps < 800:
+            out = tr.system.iterate()
+            pulls = max(pulls, out["actor_pulls"])
+        import ray
+        src_version, _ = ray.get(tr.system.pool.source_handle.get.remote(-2))
+        assert tr.system.replay.size > 8
+        assert tr.learner.steps > 0
+        assert src_version == tr.learner.steps - tr.learner.steps % 2  # published by the learner
+        assert pulls >= 2  # actors pulled parameters more than once (initial + new ones)
+    finally:
+        tr.close()
+        import ray
+        ray.shutdown()
+
+
+def _train_cmd(run, steps, extra=()):
+    return [sys.executable, "-m", "hvc_core", "train-ll", "--clip", "09_04", "--run", str(run), "--serial",
+            "--steps", str(steps), "--eval-every", "200", "--json", *extra]
+
+
+def test_sigkill_while_writing_leaves_last_good_checkpoint_and_resume_continues(tmp_path):
+    run = tmp_path / "run"
+    ckdir = run / "checkpoints"
+    proc = subprocess.Popen(_train_cmd(run, 100000), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    killed_mid_write = False
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            if ckdir.is_dir():
+                names = os.listdir(ckdir)
+                done = [n for n in names if n.endswith(".pt") and not n.startswith(".")]
+                if done and any(n.startswith(".") for n in names):
+                    proc.send_signal(signal.SIGKILL)  # a temp file is being written right now
+                    killed_mid_write = True
+                    break
+            time.sleep(0.0005)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert killed_mid_write, "never caught the trainer writing a checkpoint"
+    found = latest_checkpoint(run)
+    assert found is not None
+    path, data = found
+    steps_before = int(data["counters"]["env_steps"])
+    out = subprocess.run(_train_cmd(run, steps_before + 400, ["--resume"]), capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)
+    assert res["env_steps"] >= steps_before + 400
+    assert res["learner_steps"] > int(data["learner_steps"])
+    assert not [n for n in os.listdir(ckdir) if n.startswith(".")]  # the torn temp file was cleared
+
+
+def test_learner_fits_q_on_a_fixed_batch():
+    """A short run that must improve a measured number: the critic's TD error on replay."""
+    from hvc_core.skills.learner import TrackingLearner
+    rng = np.random.default_rng(0)
+    B, T, O, A = 16, 5, 12, 4
+    batch = {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
+             "action": rng.uniform(-1, 1, (B, T, A)).astype(np.float32),
+             "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
+             "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
+             "log_mu": np.zeros((B, T), np.float32)}
+    lr = TrackingLearner(O, A, LearnerConfig(hidden=(64, 64), unroll=T, target_period=50), seed=0)
+    first = lr.update(batch)["critic_loss"]
+    for _ in range(300):
+        last = lr.update(batch)["critic_loss"]
+    assert last < 0.2 * first
