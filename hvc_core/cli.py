@@ -113,14 +113,17 @@ def cmd_mocap_show(args) -> int:
 
 
 # --- bench ---------------------------------------------------------------------------------
-def cmd_bench_env(args) -> int:
-    from hvc_core.bench.env_bench import bench_env
-    res = bench_env(steps=args.steps, vision_steps=args.vision_steps, seed=args.seed)
-    if args.json:
+def _print_result(res: dict, as_json: bool) -> None:
+    if as_json:
         print(json.dumps(res, indent=2))
     else:
         for k, v in res.items():
             print(f"{k:34s} {v:.3f}" if isinstance(v, float) else f"{k:34s} {v}")
+
+
+def cmd_bench_env(args) -> int:
+    from hvc_core.bench.env_bench import bench_env
+    _print_result(bench_env(steps=args.steps, vision_steps=args.vision_steps, seed=args.seed), args.json)
     return 0
 
 
@@ -276,12 +279,7 @@ def cmd_demo(args) -> int:
 
 def cmd_bench_train(args) -> int:
     from hvc_core.bench.train_bench import bench_train
-    res = bench_train(ray_seconds=args.ray_seconds)
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        for k, v in res.items():
-            print(f"{k:34s} {v:.3f}" if isinstance(v, float) else f"{k:34s} {v}")
+    _print_result(bench_train(ray_seconds=args.ray_seconds), args.json)
     return 0
 
 

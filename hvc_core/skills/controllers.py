@@ -14,12 +14,12 @@ Both are tracking environments whose episode reference is built at reset:
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from hvc_core.io import read_json
 from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
 
 STEER_RANGE = 1.5
@@ -92,13 +92,7 @@ class SteerableEnv(TrackingEnv):
 
 def load_transitions(path: str | Path) -> dict:
     """Read and check a transition-graph file: behaviours → clip ids, and transition weights."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: transition-graph file not found")
-    try:
-        g = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    g = read_json(path, "transition-graph file")
     for key in ("behaviours", "transitions"):
         if key not in g:
             raise ValueError(f"{path}: missing field {key!r}")

@@ -7,13 +7,12 @@ Redundant copies (`duplicate`) and extra skills are added without retraining."""
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hvc_core.io import write_json_atomic
+from hvc_core.io import read_json, write_json_atomic
 from hvc_core.runs.checkpoint import resolve_checkpoint
 from hvc_core.skills.tracker import load_policy, make_env
 
@@ -88,13 +87,7 @@ def save_fragments(path: str | Path, lib: dict) -> None:
 
 
 def load_fragments(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: fragment library not found")
-    try:
-        lib = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    lib = read_json(path, "fragment library")
     if lib.get("format") != FORMAT:
         raise ValueError(f"{path}: field 'format' is {lib.get('format')!r}, expected {FORMAT!r}")
     return lib
