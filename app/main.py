@@ -25,7 +25,7 @@ def runs_dir() -> Path:
 st.set_page_config(page_title="hvc", layout="wide")
 st.session_state["runs_dir"] = str(runs_dir())
 views = Path(__file__).resolve().parent / "views"
-page = st.navigation([st.Page(str(views / "runs.py"), title="Runs", icon=":material/monitoring:", url_path="runs"),
+page = st.navigation([st.Page(str(views / "runs.py"), title="Runs", icon=":material/monitoring:", default=True),
                       st.Page(str(views / "skills.py"), title="Skills", icon=":material/directions_run:",
                               url_path="skills")])
 st.sidebar.caption(f"runs folder: `{st.session_state['runs_dir']}`")

@@ -237,6 +237,7 @@ def cmd_app(args) -> int:
         raise CliError(f"{runs}: runs folder not found")
     cmd = [sys.executable, "-m", "streamlit", "run", str(app), "--server.address", args.address,
            "--server.port", str(args.port), "--server.headless", "true", "--browser.gatherUsageStats", "false",
+           "--client.toolbarMode", "minimal",
            "--", "--runs", str(runs)]
     print(f"hvc dashboard on http://{args.address}:{args.port} (runs: {runs})", flush=True)
     return subprocess.call(cmd, env=dict(os.environ, HVC_RUNS_DIR=str(runs)))

@@ -100,15 +100,17 @@ def test_pages_in_headless_chromium(runs_dir):
                 "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update", "--disable-sync"])
             page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{port}/runs")
+            page.goto(f"http://127.0.0.1:{port}/")
             page.wait_for_selector("[data-testid='stVegaLiteChart']", timeout=120_000)
             assert page.locator("[data-testid='stException']").count() == 0
+            assert page.get_by_text("Page not found").count() == 0
             assert "Runs" in page.locator("h1").first.inner_text()
             page.goto(f"http://127.0.0.1:{port}/skills")
             page.wait_for_selector("video", timeout=180_000)
             page.wait_for_selector("[data-testid='stVegaLiteChart']", timeout=60_000)
             assert page.locator("video").count() == 2
             assert page.locator("[data-testid='stException']").count() == 0
+            assert page.get_by_text("Page not found").count() == 0
             page.screenshot(path=str(runs_dir / "skills.png"))
             browser.close()
     finally:
