@@ -226,6 +226,17 @@ def cmd_fragments_list(args) -> int:
     return 0
 
 
+def cmd_zoo_export(args) -> int:
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.zoo import export_skill
+    try:
+        path = export_skill(args.run, args.name)
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    print(f"{args.run} -> {path} ({path.stat().st_size // 1024} KiB)")
+    return 0
+
+
 def cmd_app(args) -> int:
     import os
     import subprocess
@@ -348,6 +359,13 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("file")
     fl.add_argument("--json", action="store_true")
     fl.set_defaults(func=cmd_fragments_list)
+
+    zoo = sub.add_parser("zoo", help="the shipped skill zoo")
+    zsub = zoo.add_subparsers(dest="zoo_command", required=True)
+    zex = zsub.add_parser("export", help="copy a run's latest policy (no replay, no optimizer) into the zoo")
+    zex.add_argument("run", help="run folder or checkpoint")
+    zex.add_argument("--name", required=True, help="skill name in the zoo, e.g. run")
+    zex.set_defaults(func=cmd_zoo_export)
 
     app = sub.add_parser("app", help="start the Streamlit dashboard (bound to 127.0.0.1 unless asked)")
     app.add_argument("--port", type=int, default=8501)
