@@ -237,6 +237,12 @@ def cmd_zoo_export(args) -> int:
     return 0
 
 
+def cmd_zoo_report(args) -> int:
+    from analyses.zoo import markdown_table
+    print(markdown_table(args.runs))
+    return 0
+
+
 def cmd_app(args) -> int:
     import os
     import subprocess
@@ -366,6 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
     zex.add_argument("run", help="run folder or checkpoint")
     zex.add_argument("--name", required=True, help="skill name in the zoo, e.g. run")
     zex.set_defaults(func=cmd_zoo_export)
+    zrep = zsub.add_parser("report", help="markdown table of skill runs: reached metrics, steps, time, curve")
+    zrep.add_argument("runs", nargs="+", help="skill run folders")
+    zrep.set_defaults(func=cmd_zoo_report)
 
     app = sub.add_parser("app", help="start the Streamlit dashboard (bound to 127.0.0.1 unless asked)")
     app.add_argument("--port", type=int, default=8501)

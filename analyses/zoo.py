@@ -1,0 +1,40 @@
+"""The skill-zoo table of the README: what each skill reached on held-out start times, the
+env steps and wall time it took, and its learning curve (evaluation points)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hvc_core.runs.checkpoint import load_checkpoint
+from hvc_core.runs.metrics import read_metrics
+
+
+def skill_summary(run_dir: str | Path) -> dict:
+    run_dir = Path(run_dir)
+    evals = read_metrics(run_dir / "eval.jsonl")
+    from hvc_core.runs.checkpoint import list_checkpoints
+    ck = list_checkpoints(run_dir)
+    counters = load_checkpoint(ck[-1])["counters"] if ck else {}
+    cfg = json.loads((run_dir / "config.json").read_text())
+    last = evals[-1] if evals else {}
+    return {"run": run_dir.name, "controller": cfg.get("controller"), "clip": cfg.get("clip") or "",
+            "env_steps": int(counters.get("env_steps", 0)), "wall_s": float(counters.get("wall_seconds", 0.0)),
+            "fraction_tracked": last.get("fraction_tracked"), "mean_reward": last.get("mean_reward"),
+            "curve": [(int(e["env_steps"]), round(e["fraction_tracked"], 3), round(e["mean_reward"], 3)) for e in evals]}
+
+
+def markdown_table(runs: list[str | Path], curve_points: int = 6) -> str:
+    rows = [skill_summary(r) for r in runs]
+    out = ["| skill run | controller | clip | env steps | wall time | fraction tracked | mean reward | learning curve: env steps → (tracked, reward) |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r["curve"]
+        if len(c) > curve_points:
+            idx = [round(i * (len(c) - 1) / (curve_points - 1)) for i in range(curve_points)]
+            c = [c[i] for i in idx]
+        curve = ", ".join(f"{s // 1000}k → ({t:.2f}, {w:.2f})" for s, t, w in c)
+        ft = "—" if r["fraction_tracked"] is None else f"{r['fraction_tracked']:.3f}"
+        mr = "—" if r["mean_reward"] is None else f"{r['mean_reward']:.3f}"
+        out.append(f"| {r['run']} | {r['controller']} | {r['clip']} | {r['env_steps']:,} | {r['wall_s'] / 60:.0f} min "
+                   f"| {ft} | {mr} | {curve} |")
+    return "\n".join(out)
