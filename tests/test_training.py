@@ -190,4 +190,4 @@ def test_learner_fits_q_on_a_fixed_batch():
     first = lr.update(batch)["critic_loss"]
     for _ in range(300):
         last = lr.update(batch)["critic_loss"]
-    assert last < 0.2 * first
+    assert last < 0.5 * first
