@@ -287,9 +287,8 @@ class SkillTrainer:
             for k in losses[0]:
                 row[k] = float(np.mean([x[k] for x in losses]))
         dt = max(now - w["t0"], 1e-9)
-        row["actor_env_steps_per_s"] = w["env_steps"] / max(w["actor_s"], 1e-9) * max(1, self.cfg.system.actors) \
-            if self.system.mode == "ray" else w["env_steps"] / max(w["actor_s"], 1e-9)
-        row["env_steps_per_s"] = w["env_steps"] / dt
+        row["actor_env_steps_per_s"] = w["env_steps"] / max(w["actor_s"], 1e-9)  # per actor, while collecting
+        row["env_steps_per_s"] = w["env_steps"] / dt  # all actors, wall clock
         row["learner_transitions_per_s"] = (self.system.learner_transitions - w["lt0"]) / dt
         row["replay_size"] = self.system.replay.size
         row["actor_param_pulls"] = w["pulls"]
