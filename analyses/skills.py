@@ -23,7 +23,7 @@ def available_skills(runs_dir: str | Path | None = None) -> dict[str, Path]:
 
 
 def rollout(checkpoint: str | Path, start_frame: int = 0, max_steps: int = 200, width: int = 240,
-            height: int = 180, render: bool = True) -> dict:
+            height: int = 176, render: bool = True) -> dict:
     """Run the skill's policy (mean action) from a reference start; render the physics and
     the kinematic reference side by side; log the energy terms per step."""
     from hvc_core.sim.render import tracking_camera
