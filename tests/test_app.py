@@ -92,9 +92,16 @@ def test_pages_in_headless_chromium(runs_dir):
                 break
             except OSError:
                 time.sleep(0.5)
-        # bound to localhost only
-        out = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout
-        assert f"127.0.0.1:{port}" in out and f"0.0.0.0:{port}" not in out
+        # bound to localhost only: the kernel's table of listening TCP sockets
+        listening = set()
+        for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+            if Path(table).exists():
+                for line in Path(table).read_text().splitlines()[1:]:
+                    local, state = line.split()[1], line.split()[3]
+                    addr, p = local.rsplit(":", 1)
+                    if state == "0A" and int(p, 16) == port:
+                        listening.add(addr)
+        assert listening == {"0100007F"}, listening
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=[
                 "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
