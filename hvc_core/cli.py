@@ -29,7 +29,7 @@ def cmd_mocap_import(args) -> int:
 
     from hvc_core.mocap.bvh import BvhError
     from hvc_core.mocap.importer import ClipImporter, collect_bvh_paths, read_manifest
-    from hvc_core.mocap.library import LibraryError, load_library, save_library
+    from hvc_core.mocap.clip_library import LibraryError, load_library, save_library
     from hvc_core.mocap.mapping import MappingError, load_mapping
 
     paths = collect_bvh_paths(args.inputs)
@@ -40,7 +40,7 @@ def cmd_mocap_import(args) -> int:
             raise CliError(f"{p}: file not found (expected a BVH file)")
     try:
         mapping = load_mapping(args.mapping) if args.mapping else None
-        library = load_library(args.library)
+        library = load_library(args.clip_library)
     except (MappingError, LibraryError) as e:
         raise CliError(str(e)) from None
     ids = [p.stem for p in paths]
@@ -49,7 +49,7 @@ def cmd_mocap_import(args) -> int:
         raise CliError(f"clip ids {dup_in_args} are given more than once")
     existing = [i for i in ids if i in library]
     if existing and not args.overwrite:
-        raise CliError(f"{args.library}: clip ids {existing} already exist (use --overwrite to replace them)")
+        raise CliError(f"{args.clip_library}: clip ids {existing} already exist (use --overwrite to replace them)")
     importer = ClipImporter(mapping)
     manifests: dict[Path, dict] = {}
     new = {}
@@ -60,25 +60,25 @@ def cmd_mocap_import(args) -> int:
         try:
             clip = importer.import_file(p, manifests[folder].get(p.stem, ""))
         except (BvhError, MappingError, ValueError) as e:
-            raise CliError(f"{e} (library {args.library} left unchanged)") from None
+            raise CliError(f"{e} (library {args.clip_library} left unchanged)") from None
         new[clip.id] = clip
     library.update(new)
-    save_library(args.library, library)
+    save_library(args.clip_library, library)
     rows = [new[i].summary() for i in ids]
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
         _print_table(rows, _CLIP_COLS)
-        print(f"{len(rows)} clip(s) written to {args.library} ({len(library)} in the library)")
+        print(f"{len(rows)} clip(s) written to {args.clip_library} ({len(library)} in the library)")
     return 0
 
 
 def cmd_mocap_list(args) -> int:
-    from hvc_core.mocap.library import LibraryError, load_library
-    if not Path(args.library).exists():
-        raise CliError(f"{args.library}: library file not found")
+    from hvc_core.mocap.clip_library import LibraryError, load_library
+    if not Path(args.clip_library).exists():
+        raise CliError(f"{args.clip_library}: library file not found")
     try:
-        lib = load_library(args.library)
+        lib = load_library(args.clip_library)
     except LibraryError as e:
         raise CliError(str(e)) from None
     rows = [lib[k].summary() for k in sorted(lib)]
@@ -90,13 +90,13 @@ def cmd_mocap_list(args) -> int:
 
 
 def cmd_mocap_show(args) -> int:
-    from hvc_core.mocap.library import LibraryError, load_library
+    from hvc_core.mocap.clip_library import LibraryError, load_library
     try:
-        lib = load_library(args.library)
+        lib = load_library(args.clip_library)
     except LibraryError as e:
         raise CliError(str(e)) from None
     if args.clip not in lib:
-        raise CliError(f"{args.library}: no clip {args.clip!r} (have: {', '.join(sorted(lib))})")
+        raise CliError(f"{args.clip_library}: no clip {args.clip!r} (have: {', '.join(sorted(lib))})")
     clip = lib[args.clip]
     info = clip.summary() | {"source_frames": list(clip.source_frames),
                              "cycle_displacement_m": [round(float(x), 4) for x in clip.cycle_displacement]}
@@ -138,7 +138,7 @@ def cmd_train_ll(args) -> int:
         raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
     if args.controller == "clip" and not args.clip:
         raise CliError("--clip is required for --controller clip")
-    cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.library or "",
+    cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.clip_library or "",
                       transitions=args.transitions or "", steps=args.steps, seed=args.seed)
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
     if args.eta is not None:
@@ -263,13 +263,13 @@ def cmd_app(args) -> int:
 def cmd_demo(args) -> int:
     """The main job on the embedded default: clip library, env benchmark, shipped skills
     evaluated, fragment library built, a rollout video, and how to open the dashboard."""
-    from hvc_core.mocap.library import DEFAULT_LIBRARY
+    from hvc_core.mocap.clip_library import DEFAULT_LIBRARY
     from hvc_core.skills.zoo import STANDARD_SKILLS, ZOO_DIR, zoo_entries
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"== shipped clip library ({DEFAULT_LIBRARY.name}) ==")
-    cmd_mocap_list(argparse.Namespace(library=str(DEFAULT_LIBRARY), json=False))
+    cmd_mocap_list(argparse.Namespace(clip_library=str(DEFAULT_LIBRARY), json=False))
     print("\n== hvc bench env ==")
     cmd_bench_env(argparse.Namespace(steps=args.steps, vision_steps=args.vision_steps, seed=0, json=False))
     zoo = dict(zoo_entries())
@@ -302,7 +302,7 @@ def cmd_bench_train(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvc_core.mocap.library import DEFAULT_LIBRARY
+    from hvc_core.mocap.clip_library import DEFAULT_LIBRARY
 
     p = argparse.ArgumentParser(prog="hvc", description="Hierarchical visuomotor control of simulated humanoids.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -311,18 +311,19 @@ def build_parser() -> argparse.ArgumentParser:
     msub = mocap.add_subparsers(dest="mocap_command", required=True)
     imp = msub.add_parser("import", help="retarget BVH files onto the humanoid and add them to a clip library")
     imp.add_argument("inputs", nargs="+", help="BVH files or folders of BVH files")
-    imp.add_argument("--library", required=True, help="clip library file (HDF5) to create or extend")
+    imp.add_argument("--library", dest="clip_library", required=True, help="clip library file (HDF5) to create or extend")
     imp.add_argument("--mapping", help="file of 'bvh_joint humanoid_body' lines (default: the CMU mapping)")
     imp.add_argument("--overwrite", action="store_true", help="replace clips whose id already exists")
     imp.add_argument("--json", action="store_true", help="print a JSON list of the imported clips")
     imp.set_defaults(func=cmd_mocap_import)
     lst = msub.add_parser("list", help="table of the clips in a library")
-    lst.add_argument("--library", default=str(DEFAULT_LIBRARY), help="clip library (default: the shipped one)")
+    lst.add_argument("--library", dest="clip_library", default=str(DEFAULT_LIBRARY),
+                     help="clip library (default: the shipped one)")
     lst.add_argument("--json", action="store_true")
     lst.set_defaults(func=cmd_mocap_list)
     show = msub.add_parser("show", help="details of one clip, optionally a video of its kinematic playback")
     show.add_argument("clip", help="clip id")
-    show.add_argument("--library", default=str(DEFAULT_LIBRARY))
+    show.add_argument("--library", dest="clip_library", default=str(DEFAULT_LIBRARY))
     show.add_argument("--video", help="write an MP4 of the reference played on the humanoid")
     show.add_argument("--loops", type=int, default=3, help="cycles to play for cyclic clips")
     show.add_argument("--json", action="store_true")
@@ -337,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")
     tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
     tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
-    tll.add_argument("--library", help="clip library (default: the shipped one)")
+    tll.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
     tll.add_argument("--eta", type=float, help="KL weight η of eq. 3 (default: the config's)")

@@ -32,5 +32,5 @@ def importer():
 
 @pytest.fixture(scope="session")
 def shipped_library():
-    from hvc_core.mocap.library import load_library
+    from hvc_core.mocap.clip_library import load_library
     return load_library()

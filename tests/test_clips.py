@@ -75,7 +75,7 @@ def test_blend_cycle_removes_mismatch_exactly():
 
 
 def test_library_round_trip(tmp_path, shipped_library):
-    from hvc_core.mocap.library import load_library, save_library
+    from hvc_core.mocap.clip_library import load_library, save_library
     sub = {k: shipped_library[k] for k in ("09_04", "77_02")}
     save_library(tmp_path / "lib.h5", sub)
     back = load_library(tmp_path / "lib.h5")

@@ -76,14 +76,14 @@ def config_differences(a: dict, b: dict) -> list[str]:
 
 # --- environments --------------------------------------------------------------------------
 def _library(cfg_library: str):
-    from hvc_core.mocap.library import DEFAULT_LIBRARY, load_library
+    from hvc_core.mocap.clip_library import DEFAULT_LIBRARY, load_library
     return load_library(cfg_library or DEFAULT_LIBRARY)
 
 
 def make_env(cfg_dict: dict, split: str = "train", seed: int = 0):
     """The training (or held-out evaluation) environment of a skill config (picklable args)."""
     cfg = config_from_dict(cfg_dict)
-    lib = _library(cfg.library)
+    lib = _library(cfg_dict.get("library", ""))
     if cfg.controller == "clip":
         if cfg.clip not in lib:
             raise KeyError(f"clip {cfg.clip!r} is not in the library (have: {', '.join(sorted(lib))})")
