@@ -54,6 +54,7 @@ class Humanoid:
     joint_qvel: np.ndarray
     joint_names: tuple[str, ...]
     joint_range: np.ndarray  # (56, 2)
+    actuators: np.ndarray  # the walker's actuator ids (indices into data.ctrl)
     actuator_joint: np.ndarray  # for actuator i, the index (into joint_*) of its joint
     root_body: int
     appendage_bodies: np.ndarray  # APPENDAGES
@@ -115,7 +116,7 @@ class Humanoid:
             root_qpos=slice(qa, qa + 7), root_qvel=slice(va, va + 6),
             joint_qpos=model.jnt_qposadr[hinges].copy(), joint_qvel=model.jnt_dofadr[hinges].copy(),
             joint_names=names, joint_range=model.jnt_range[hinges].copy(),
-            actuator_joint=actuator_joint,
+            actuators=np.array(walker_acts), actuator_joint=actuator_joint,
             root_body=root,
             appendage_bodies=np.array([bid(n) for n in APPENDAGES]),
             end_effector_bodies=np.array([bid(n) for n in END_EFFECTORS]),

@@ -20,7 +20,6 @@ class HumanoidSim:
         self.data = mujoco.MjData(model)
         self.humanoid = humanoid or Humanoid.from_model(model)
         h = self.humanoid
-        self._act = np.array([a for a in range(model.nu)])[: len(h.actuator_joint)]
         nj = h.num_joints
         n_app = len(h.appendage_bodies)
         # Layout of the proprioception vector, fixed for the lifetime of the sim.
@@ -58,7 +57,7 @@ class HumanoidSim:
     def step(self, ctrl: np.ndarray) -> None:
         """One control step (N_SUBSTEPS physics steps) with the given normalized action."""
         m, d = self.model, self.data
-        d.ctrl[self._act] = ctrl
+        d.ctrl[self.humanoid.actuators] = ctrl
         mujoco.mj_step2(m, d)
         mujoco.mj_step(m, d, N_SUBSTEPS - 1)
         mujoco.mj_step1(m, d)

@@ -112,12 +112,6 @@ class _PolicyFactory:
         return make_policy(self.cfg_dict, obs_size, action_size)
 
 
-def reference_dataset(env) -> tuple[np.ndarray, np.ndarray]:
-    """Reference observations s*_t and next-pose actions a*_{t+1} for pre-training and
-    observation statistics."""
-    return env.reference_dataset()
-
-
 def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean and spread for input normalisation: reference-state statistics, with the spread
     floored at each group's typical scale in motion (reference states of a near-static clip
@@ -190,7 +184,7 @@ class SkillTrainer:
         torch.set_num_threads(1)
         self.eval_env = make_env(self.cfg_dict, "eval", seed=cfg.seed + 999)
         obs_size, act_size = self.eval_env.observation_size, self.eval_env.action_size
-        ref_obs, ref_act = reference_dataset(self.eval_env)
+        ref_obs, ref_act = self.eval_env.reference_dataset()
         self.learner = TrackingLearner(obs_size, act_size, cfg.learner, *observation_stats(self.eval_env, ref_obs),
                                        seed=cfg.seed)
         self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
