@@ -176,6 +176,26 @@ def test_sigkill_while_writing_leaves_last_good_checkpoint_and_resume_continues(
     assert not [n for n in os.listdir(ckdir) if n.startswith(".")]  # the torn temp file was cleared
 
 
+def test_sigterm_stops_with_a_final_checkpoint(tmp_path):
+    """A stop request ends training cleanly: exit 0, and the last checkpoint holds every step run."""
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_train_cmd(run, 100000), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    metrics = run / "metrics.jsonl"  # its first row is written inside the training loop
+    while time.time() < deadline and not (metrics.exists() and metrics.stat().st_size > 0) and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "trainer exited before it was asked to stop"
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr[-2000:]
+    res = json.loads(stdout)
+    assert res["stopped_early"] is True
+    assert 0 < res["env_steps"] < 100000
+    _, data = latest_checkpoint(run)
+    assert int(data["counters"]["env_steps"]) == res["env_steps"]
+    assert data["learner_steps"] == res["learner_steps"]
+
+
 def test_learner_fits_q_on_a_fixed_batch():
     """A short run that must improve a measured number: the critic's TD error on replay."""
     from hvc_core.skills.learner import TrackingLearner

@@ -3,8 +3,11 @@ share its learner): config, environment factory, reference data, evaluation, the
 with metrics, checkpoints and resume."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -190,6 +193,7 @@ class SkillTrainer:
         self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
                          "wall_seconds": 0.0}
         self.pretrain_nll = None
+        self.stop_requested = False
         replay_state = None
         if existing is not None:
             data = existing[1]
@@ -229,7 +233,28 @@ class SkillTrainer:
                             "eval_mean_reward": res["mean_reward"]})
         return res
 
+    def request_stop(self, *_signal_args) -> None:
+        """Finish the current iteration, then evaluate, checkpoint and return (SIGINT/SIGTERM)."""
+        self.stop_requested = True
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self):
+        self.stop_requested = False
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+
     def train(self) -> dict:
+        """Train until `cfg.steps` env steps or a stop request; always ends on a checkpoint."""
+        with self._stop_on_signals():
+            return self._train()
+
+    def _train(self) -> dict:
         from tqdm import tqdm
         cfg, c, sysm = self.cfg, self.counters, self.system
         bar = tqdm(total=cfg.steps, initial=min(c["env_steps"], cfg.steps), unit="step", desc="train-ll",
@@ -239,7 +264,7 @@ class SkillTrainer:
         t_start = time.perf_counter() - c["wall_seconds"]
         if self.pretrain_nll is not None:
             self.metrics.write({"learner_steps": 0, "pretrain_nll": self.pretrain_nll})
-        while c["env_steps"] < cfg.steps:
+        while c["env_steps"] < cfg.steps and not self.stop_requested:
             out = sysm.iterate()
             c["env_steps"] = sysm.env_steps
             c["episodes"] += len(out["episodes"])
@@ -266,7 +291,7 @@ class SkillTrainer:
         c["wall_seconds"] = time.perf_counter() - t_start
         self.checkpoint()
         return {"env_steps": c["env_steps"], "learner_steps": sysm.learner_transitions,
-                "wall_seconds": c["wall_seconds"], **res}
+                "wall_seconds": c["wall_seconds"], "stopped_early": c["env_steps"] < cfg.steps, **res}
 
     def _log(self, w: dict, bar) -> None:
         now = time.perf_counter()
