@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hvc_core.tracking.reward import RewardConfig, TrackingFeatures, energies, quat_angle, tracking_reward
+from hvc_core.tracking.reward import (RewardConfig, TrackingFeatures, energies, heading_error, quat_angle,
+                                     tracking_reward)
 
 
 def _features(seed=0):
@@ -76,3 +77,14 @@ def test_quat_angle_sign_invariant():
     assert quat_angle(q, -q) == pytest.approx(0.0, abs=1e-7)
     assert quat_angle(np.array([1.0, 0, 0, 0]), np.array([0.0, 0, 0, 1])) == pytest.approx(math.pi)
     assert energies(_features(1), _features(1))["ori"] == pytest.approx(0.0, abs=1e-7)
+
+
+def test_heading_error_separates_yaw_from_tilt():
+    def axis_angle(axis, angle):
+        axis = np.asarray(axis, float) / np.linalg.norm(axis)
+        return np.r_[np.cos(angle / 2), np.sin(angle / 2) * axis]
+    upright = np.array([1.0, 0, 0, 0])
+    assert heading_error(axis_angle([0, 0, 1], 0.3), upright) == pytest.approx(0.3)
+    assert heading_error(axis_angle([0, 0, 1], -3.0), axis_angle([0, 0, 1], 3.0)) == pytest.approx(2 * np.pi - 6.0)
+    assert heading_error(axis_angle([1, 0, 0], 0.4), upright) == pytest.approx(0.0, abs=1e-12)  # pure tilt
+    assert quat_angle(axis_angle([1, 0, 0], 0.4), upright) == pytest.approx(0.4)

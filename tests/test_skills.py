@@ -124,6 +124,7 @@ def test_eval_ll_json(skill_runs, capsys):
     res = json.loads(capsys.readouterr().out)
     assert {"clip", "episodes", "fraction_tracked", "mean_reward", "energy_qpos", "energy_ori"} <= set(res)
     assert res["clip"] == "09_04" and res["episodes"] == 2 and 0 < res["fraction_tracked"] <= 1
+    assert 0 <= res["heading_error"] <= res["energy_ori"] + 1e-9  # the heading is part of the root error
 
 
 def test_eval_ll_missing_checkpoint(tmp_path, capsys):

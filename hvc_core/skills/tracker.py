@@ -20,6 +20,7 @@ from hvc_core.runs.metrics import MetricsWriter
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
 from hvc_core.skills.networks import GaussianPolicy
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
+from hvc_core.tracking.reward import heading_error
 from hvc_core.training.system import ActorLearnerSystem, SystemConfig
 
 CONTROLLERS = ("clip", "steerable", "switching")
@@ -128,7 +129,7 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts."""
     starts = list(env.start_frames)
-    fracs, rewards, lengths, energies, logs = [], [], [], {}, []
+    fracs, rewards, lengths, energies, logs, headings = [], [], [], {}, [], []
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
         ep_r, n, budget = [], 0, env.episode_budget
@@ -140,6 +141,7 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
             res = env.step(a.numpy())
             n += 1
             ep_r.append(res.reward)
+            headings.append(heading_error(env.sim.data.qpos[3:7], env.reference_features(env.frame).root_quat))
             for k, v in res.energies.items():
                 energies.setdefault(k, []).append(v)
             if record:
@@ -155,7 +157,8 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
         logs.append(ep_log)
     out = {"episodes": episodes, "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
            "episode_length": float(np.mean(lengths)),
-           **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()}}
+           **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
+           "heading_error": float(np.mean(headings))}
     if record:
         out["logs"] = logs
     return out

@@ -47,6 +47,18 @@ def quat_angle(q: np.ndarray, q_ref: np.ndarray) -> float:
     return 2.0 * float(np.arccos(dot))
 
 
+def heading_error(q: np.ndarray, q_ref: np.ndarray) -> float:
+    """|yaw(q) − yaw(q_ref)| in [0, π], yaw being the heading of the root's x axis projected
+    onto the ground: the heading part of the root orientation error.
+    Not a reward term: a diagnostic, since no global heading reaches the policy (SPEC §4),
+    so heading drift is the part of E_ori a tracker cannot see."""
+    def yaw(quat):
+        w, x, y, z = quat
+        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    d = yaw(q) - yaw(q_ref)
+    return float(abs((d + np.pi) % (2.0 * np.pi) - np.pi))
+
+
 def energies(walker: TrackingFeatures, ref: TrackingFeatures) -> dict[str, float]:
     """Every energy term of eq. 2 (before weighting)."""
     return {
