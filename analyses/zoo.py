@@ -9,6 +9,14 @@ from hvc_core.runs.checkpoint import load_checkpoint
 from hvc_core.runs.metrics import read_metrics
 
 
+TRACKED_TARGET = 0.9  # SPEC §4 / the zoo target: fraction of the clip tracked
+
+
+def steps_to_tracked(evals: list[dict], threshold: float = TRACKED_TARGET) -> int | None:
+    """Env steps at the first evaluation whose fraction tracked reached `threshold` (None if none)."""
+    return next((int(e["env_steps"]) for e in evals if e["fraction_tracked"] >= threshold), None)
+
+
 def skill_summary(run_dir: str | Path) -> dict:
     run_dir = Path(run_dir)
     evals = read_metrics(run_dir / "eval.jsonl")
@@ -20,13 +28,15 @@ def skill_summary(run_dir: str | Path) -> dict:
     return {"run": run_dir.name, "controller": cfg.get("controller"), "clip": cfg.get("clip") or "",
             "env_steps": int(counters.get("env_steps", 0)), "wall_s": float(counters.get("wall_seconds", 0.0)),
             "fraction_tracked": last.get("fraction_tracked"), "mean_reward": last.get("mean_reward"),
+            "steps_to_tracked": steps_to_tracked(evals),
             "curve": [(int(e["env_steps"]), round(e["fraction_tracked"], 3), round(e["mean_reward"], 3)) for e in evals]}
 
 
 def markdown_table(runs: list[str | Path], curve_points: int = 6) -> str:
     rows = [skill_summary(r) for r in runs]
-    out = ["| skill run | controller | clip | env steps | wall time | fraction tracked | mean reward | learning curve: env steps → (tracked, reward) |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = ["| skill run | controller | clip | env steps | wall time | fraction tracked | mean reward "
+           f"| env steps to tracked ≥ {TRACKED_TARGET} | learning curve: env steps → (tracked, reward) |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c = r["curve"]
         if len(c) > curve_points:
@@ -35,6 +45,7 @@ def markdown_table(runs: list[str | Path], curve_points: int = 6) -> str:
         curve = ", ".join(f"{s // 1000}k → ({t:.2f}, {w:.2f})" for s, t, w in c)
         ft = "—" if r["fraction_tracked"] is None else f"{r['fraction_tracked']:.3f}"
         mr = "—" if r["mean_reward"] is None else f"{r['mean_reward']:.3f}"
+        reached = "not yet" if r["steps_to_tracked"] is None else f"{r['steps_to_tracked']:,}"
         out.append(f"| {r['run']} | {r['controller']} | {r['clip']} | {r['env_steps']:,} | {r['wall_s'] / 60:.0f} min "
-                   f"| {ft} | {mr} | {curve} |")
+                   f"| {ft} | {mr} | {reached} | {curve} |")
     return "\n".join(out)

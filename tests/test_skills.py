@@ -158,3 +158,14 @@ def test_bench_train_json_keys():
     for k in ("actor_env_steps_per_s", "learner_transitions_per_s", "learner_over_actor", "scaling_2_over_1"):
         assert res[k] > 0, k
     assert res["learner_over_actor"] == pytest.approx(res["learner_transitions_per_s"] / res["actor_env_steps_per_s"])
+
+
+def test_zoo_report_gives_steps_to_tracked(skill_runs):
+    from analyses.zoo import markdown_table, steps_to_tracked
+    evals = [{"env_steps": 100, "fraction_tracked": 0.5}, {"env_steps": 200, "fraction_tracked": 0.91},
+             {"env_steps": 300, "fraction_tracked": 0.7}]
+    assert steps_to_tracked(evals) == 200
+    assert steps_to_tracked(evals, 0.95) is None
+    table = markdown_table([skill_runs / "09_04"]).splitlines()
+    assert len(table) == 3 and table[2].startswith("| 09_04 | clip | 09_04 |")
+    assert table[0].count("|") == table[2].count("|")  # every column filled
