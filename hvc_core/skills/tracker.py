@@ -242,7 +242,7 @@ class SkillTrainer:
 
     @contextlib.contextmanager
     def _stop_on_signals(self):
-        self.stop_requested = False
+        """SIGINT/SIGTERM call `request_stop` while training (main thread only)."""
         handlers = {}
         if threading.current_thread() is threading.main_thread():
             handlers = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
