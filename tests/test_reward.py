@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hvc_core.tracking.reward import (RewardConfig, TrackingFeatures, energies, heading_error, quat_angle,
+from hvc_core.tracking.reward import (RewardConfig, TrackingFeatures, energies, heading_error, quat_log_distance,
                                      tracking_reward)
 
 
@@ -54,7 +54,7 @@ def test_each_term_moves_energy_the_right_way(field, term):
 def test_hand_computed_case():
     z56 = np.zeros(56)
     ref = TrackingFeatures(z56, z56, np.array([1.0, 0, 0, 0]), np.zeros((4, 3)), np.zeros(3), np.zeros(3))
-    ang = 0.5  # rotation about x by 0.5 rad
+    ang = 1.0  # rotation about x by 1 rad: the quaternion log has norm ang/2
     walker = TrackingFeatures(
         joints_pos=np.full(56, 0.2),                       # E_qpos = 0.2
         joints_vel=np.r_[np.full(28, 1.0), np.full(28, -3.0)],  # E_qvel = mean |.| = 2.0
@@ -71,11 +71,11 @@ def test_hand_computed_case():
     assert r == pytest.approx(math.exp(-10 * 14.45 / 30))
 
 
-def test_quat_angle_sign_invariant():
+def test_quat_log_distance_sign_invariant():
     q = np.array([0.9, 0.1, 0.3, 0.2])
     q /= np.linalg.norm(q)
-    assert quat_angle(q, -q) == pytest.approx(0.0, abs=1e-7)
-    assert quat_angle(np.array([1.0, 0, 0, 0]), np.array([0.0, 0, 0, 1])) == pytest.approx(math.pi)
+    assert quat_log_distance(q, -q) == pytest.approx(0.0, abs=1e-7)
+    assert quat_log_distance(np.array([1.0, 0, 0, 0]), np.array([0.0, 0, 0, 1])) == pytest.approx(math.pi / 2)
     assert energies(_features(1), _features(1))["ori"] == pytest.approx(0.0, abs=1e-7)
 
 
@@ -87,4 +87,17 @@ def test_heading_error_separates_yaw_from_tilt():
     assert heading_error(axis_angle([0, 0, 1], 0.3), upright) == pytest.approx(0.3)
     assert heading_error(axis_angle([0, 0, 1], -3.0), axis_angle([0, 0, 1], 3.0)) == pytest.approx(2 * np.pi - 6.0)
     assert heading_error(axis_angle([1, 0, 0], 0.4), upright) == pytest.approx(0.0, abs=1e-12)  # pure tilt
-    assert quat_angle(axis_angle([1, 0, 0], 0.4), upright) == pytest.approx(0.4)
+    assert quat_log_distance(axis_angle([1, 0, 0], 0.4), upright) == pytest.approx(0.2)
+
+
+def test_quat_log_distance_matches_dm_control_quat_dist():
+    from dm_control.utils import transformations as tr
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q, q_ref = rng.normal(size=(2, 4))
+        q, q_ref = q / np.linalg.norm(q), q_ref / np.linalg.norm(q_ref)
+        if np.dot(q, q_ref) < 0:  # dm_control's value is the long way round for these
+            q_ref = -q_ref
+        expected = float(tr.quat_dist(q, q_ref)[0])
+        assert quat_log_distance(q, q_ref) == pytest.approx(expected, abs=1e-5)
+        assert quat_log_distance(q, -q_ref) == pytest.approx(expected, abs=1e-5)

@@ -39,19 +39,21 @@ class TrackingFeatures:
     gyro: np.ndarray  # (3,) root angular velocity
 
 
-def quat_angle(q: np.ndarray, q_ref: np.ndarray) -> float:
-    """‖log(q · q_ref⁻¹)‖₂: the angle (rad, in [0, π]) of the rotation between two unit
-    quaternions (the norm of the SO(3) logarithm)."""
-    # Scalar part of q · conj(q_ref) is the dot product; sign-invariant.
+def quat_log_distance(q: np.ndarray, q_ref: np.ndarray) -> float:
+    """‖log(q · q_ref⁻¹)‖₂ of eq. 2: the norm of the quaternion logarithm of the relative
+    rotation, which is half its rotation angle (in [0, π/2]); the same value as dm_control's
+    `transformations.quat_dist`, made sign-invariant (q and −q are one rotation)."""
+    # The scalar part of q · conj(q_ref) is the dot product; |·| picks the short way round.
     dot = min(1.0, abs(float(np.dot(q, q_ref))))
-    return 2.0 * float(np.arccos(dot))
+    return float(np.arccos(dot))
 
 
 def heading_error(q: np.ndarray, q_ref: np.ndarray) -> float:
     """|yaw(q) − yaw(q_ref)| in [0, π], yaw being the heading of the root's x axis projected
     onto the ground: the heading part of the root orientation error.
     Not a reward term: a diagnostic, since no global heading reaches the policy (SPEC §4),
-    so heading drift is the part of E_ori a tracker cannot see."""
+    so heading drift is the part of E_ori a tracker cannot see (a pure heading error ψ gives
+    E_ori = ψ/2)."""
     def yaw(quat):
         w, x, y, z = quat
         return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
@@ -64,7 +66,7 @@ def energies(walker: TrackingFeatures, ref: TrackingFeatures) -> dict[str, float
     return {
         "qpos": float(np.mean(np.abs(walker.joints_pos - ref.joints_pos))),
         "qvel": float(np.mean(np.abs(walker.joints_vel - ref.joints_vel))),
-        "ori": quat_angle(walker.root_quat, ref.root_quat),
+        "ori": quat_log_distance(walker.root_quat, ref.root_quat),
         "ee": float(np.mean(np.linalg.norm(walker.end_effectors - ref.end_effectors, axis=-1))),
         "vel": 0.1 * float(np.mean(np.abs(walker.body_vel - ref.body_vel))),
         "gyro": 0.1 * float(np.linalg.norm(walker.gyro - ref.gyro)),
