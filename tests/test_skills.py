@@ -77,6 +77,27 @@ def test_switching_follows_the_transition_graph(shipped_library):
     assert len(seen) >= 4
 
 
+def test_switching_starts_anywhere_in_any_behaviour(shipped_library):
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=0)
+    lengths = {b: c.num_frames for b, c in env.segments.items()}
+    expected = sum(n if env.segments[b].cyclic else n - 1 for b, n in lengths.items())
+    assert env.num_start_frames == expected
+    run_first = sum(n - 1 if not env.segments[b].cyclic else n for b, n in list(lengths.items())[:1])
+    assert env.behaviours[:2] == ["stand", "run"]
+    b, j = env.start_of(run_first + 5)  # the sixth frame of the run cycle
+    assert (b, j) == ("run", 5)
+    env.reset(start_frame=run_first + 5)
+    assert env.sequence[0] == "run"
+    run = env.segments["run"]
+    np.testing.assert_allclose(env.ref.qpos[0, 7:], run.qpos[5, 7:])  # starts in that pose
+    np.testing.assert_allclose(env.sim.data.qvel, run.qvel[5])  # and velocity
+    # the first segment ends at the end of the cycle: then the next behaviour's one-hot
+    switch = run.num_frames - 5
+    assert env.ref.inputs[switch - 1, env.behaviours.index("run")] == 1
+    assert env.ref.phase[switch - 1] == pytest.approx((run.num_frames - 1) / run.num_frames)
+
+
 def test_transition_file_errors(tmp_path):
     bad = tmp_path / "g.json"
     bad.write_text('{"behaviours": {"a": "09_04"}, "transitions": {"a": {"b": 1}}}')

@@ -10,7 +10,7 @@ Both are tracking environments whose episode reference is built at reset:
   file); each behaviour is a clip segment (one gait cycle for cyclic clips), placed so that
   its start root pose continues the previous segment's end (position and heading), with a
   short linear joint blend at the seam. Switches happen at segment ends. A 1-of-k input
-  names the current behaviour.
+  names the current behaviour. Episodes start at a random frame of a random behaviour.
 """
 from __future__ import annotations
 
@@ -116,19 +116,36 @@ class SwitchingEnv(TrackingEnv):
         self.segments_per_episode = segments_per_episode
         self.blend_frames = blend_frames
         first = clips[graph["behaviours"][self.behaviours[0]]]
-        super().__init__(first, config, seed=seed, **kw)
+        super().__init__(first, config, seed=seed, start_frames=[0], **kw)
         rate = self.clip.frame_rate
         self.segments = {}
         for b, cid in graph["behaviours"].items():
             c = clips[cid]
             c = c if abs(c.frame_rate - rate) < 1e-9 else c.resampled(rate, self.poser)
             self.segments[b] = c
+        self.start_frames = np.arange(self.num_start_frames)
         self.sequence: list[str] = []
-        self.forced_next: str | None = None  # set by a high level
+
+    def _segment_starts(self) -> np.ndarray:
+        """For each behaviour (in order), the first start frame that begins in it."""
+        n = [self._startable(b) for b in self.behaviours]
+        return np.r_[0, np.cumsum(n)[:-1]]
+
+    def _startable(self, b: str) -> int:
+        clip = self.segments[b]
+        return clip.num_frames if clip.cyclic else clip.num_frames - 1
 
     @property
     def num_start_frames(self) -> int:
-        return len(self.behaviours)  # a start "frame" here is the first behaviour
+        """Episodes start at any frame of any behaviour (paper §2.2: "randomly starting in a
+        pose sampled from a random mocap clip"); start frames number them behaviour by
+        behaviour."""
+        return int(sum(self._startable(b) for b in self.behaviours))
+
+    def start_of(self, start_frame: int) -> tuple[str, int]:
+        """The behaviour and its frame that a start frame names."""
+        i = int(np.searchsorted(self._segment_starts(), start_frame, side="right")) - 1
+        return self.behaviours[i], int(start_frame - self._segment_starts()[i])
 
     @property
     def last_frame(self) -> int:
@@ -140,13 +157,14 @@ class SwitchingEnv(TrackingEnv):
         return str(self.rng.choice(names, p=w / w.sum()))
 
     def episode_reference(self, start_frame: int) -> EpisodeReference:
-        b = self.behaviours[start_frame % len(self.behaviours)]
+        b, first = self.start_of(start_frame)
         parts, seq = [], []
         origin, heading, last_joints = None, None, None
         for s in range(self.segments_per_episode):
             seq.append(b)
             clip = self.segments[b]
-            d = loop_clip(clip, 0, clip.num_frames + 1 if clip.cyclic else clip.num_frames)
+            j = first if s == 0 else 0
+            d = loop_clip(clip, j, (clip.num_frames + 1 if clip.cyclic else clip.num_frames) - j)
             if origin is not None:
                 dyaw = heading - _heading(d["qpos"][0, 3:7])
                 target = np.r_[origin[:2], d["qpos"][0, 2]]
@@ -171,8 +189,8 @@ class SwitchingEnv(TrackingEnv):
 
     def reference_dataset(self) -> tuple[np.ndarray, np.ndarray]:
         obs, act = [], []
-        for f in range(self.num_start_frames):
-            self.reset(start_frame=f)
+        for f in self._segment_starts():  # one episode from the start of each behaviour
+            self.reset(start_frame=int(f))
             for t in range(len(self.ref) - 1):
                 self.sim.set_state(self.ref.qpos[t], self.ref.qvel[t])
                 self.frame = self.start_frame + t
@@ -182,7 +200,7 @@ class SwitchingEnv(TrackingEnv):
         return np.array(obs), np.array(act, np.float32)
 
 
-def make_controller_env(cfg, lib: dict, split: str, seed: int):
+def make_controller_env(cfg, lib: dict, seed: int):
     from hvc_core.skills.zoo import STANDARD_SKILLS
     if cfg.controller == "steerable":
         clip_id = cfg.clip or STANDARD_SKILLS["run"]

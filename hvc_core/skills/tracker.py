@@ -92,13 +92,14 @@ def make_env(cfg_dict: dict, split: str = "train", seed: int = 0):
         if cfg.clip not in lib:
             raise KeyError(f"clip {cfg.clip!r} is not in the library (have: {', '.join(sorted(lib))})")
         env = TrackingEnv(lib[cfg.clip], cfg.tracking, seed=seed)
-        starts = np.arange(env.num_start_frames)
-        held = starts[starts % cfg.held_out_every == cfg.held_out_every // 2]
-        if split != "all":
-            env.start_frames = held if split == "eval" else np.setdiff1d(starts, held)
-        return env
-    from hvc_core.skills.controllers import make_controller_env
-    return make_controller_env(cfg, lib, split, seed)
+    else:
+        from hvc_core.skills.controllers import make_controller_env
+        env = make_controller_env(cfg, lib, seed)
+    starts = np.arange(env.num_start_frames)
+    held = starts[starts % cfg.held_out_every == cfg.held_out_every // 2]
+    if split != "all":
+        env.start_frames = held if split == "eval" else np.setdiff1d(starts, held)
+    return env
 
 
 def make_policy(cfg_dict: dict, obs_size: int, action_size: int) -> GaussianPolicy:
@@ -127,8 +128,11 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 # --- evaluation ----------------------------------------------------------------------------
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
-    """Mean fraction tracked, per-step reward and energies over held-out starts."""
+    """Mean fraction tracked, per-step reward and energies over held-out starts (spread
+    evenly over the env's start frames)."""
     starts = list(env.start_frames)
+    if episodes < len(starts):
+        starts = [starts[(i * len(starts)) // episodes] for i in range(episodes)]
     fracs, rewards, lengths, energies, logs, headings = [], [], [], {}, [], []
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
