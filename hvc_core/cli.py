@@ -143,6 +143,10 @@ def cmd_train_ll(args) -> int:
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
     if args.eta is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
+    if args.experts:
+        if args.controller != "switching":
+            raise CliError("--experts: only the switching controller is initialised from experts")
+        cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, experts=args.experts))
     if args.eval_every:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
                                   log_every=max(100, args.eval_every // 10))
@@ -342,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
     tll.add_argument("--eta", type=float, help="KL weight η of eq. 3 (default: the config's)")
+    tll.add_argument("--experts", help="switching: initialise by DAgger from these single-clip skills "
+                                       "('zoo' or a folder of <behaviour>.pt)")
     tll.add_argument("--seed", type=int, default=0)
     tll.add_argument("--json", action="store_true")
     tll.set_defaults(func=cmd_train_ll)

@@ -190,3 +190,47 @@ def test_zoo_report_gives_steps_to_tracked(skill_runs):
     table = markdown_table([skill_runs / "09_04"]).splitlines()
     assert len(table) == 3 and table[2].startswith("| 09_04 | clip | 09_04 |")
     assert table[0].count("|") == table[2].count("|")  # every column filled
+
+
+class _ConstantExpert(torch.nn.Module):
+    def __init__(self, value: float, action_size: int):
+        super().__init__()
+        self.value, self.action_size = value, action_size
+
+    def forward(self, obs):
+        return torch.full(obs.shape[:-1] + (self.action_size,), self.value)
+
+
+def test_dagger_labels_each_state_with_the_active_behaviours_expert(shipped_library):
+    from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger
+    from hvc_core.skills.learner import TrackingLearner
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=0)
+    values = {"stand": -0.5, "run": 0.5, "left_turn": 0.2, "right_turn": -0.2}
+    label = ExpertMixture({b: _ConstantExpert(v, env.action_size) for b, v in values.items()}, env.behaviours)
+    obs = env.reset(start_frame=0)
+    assert env.sequence[0] == "stand" and np.all(label(obs) == -0.5)
+    learner = TrackingLearner(env.observation_size, env.action_size, LearnerConfig(hidden=(64,), pretrain_lr=3e-3))
+    seen = []
+
+    def fit(o, a, updates, batch):
+        seen.append((o.copy(), a.copy()))
+        return learner.pretrain(o, a, steps=updates, batch_size=batch)
+
+    cfg = DistillConfig(experts="test", iterations=2, steps_per_iteration=150, updates_per_iteration=400, batch_size=64)
+    history = dagger(learner.policy, label, env, cfg, fit, seed=0)
+    assert [h["driver"] for h in history] == ["experts", "student"]
+    assert history[0]["states"] >= 150 and history[1]["states"] >= history[0]["states"] + 150
+    o, a = seen[-1]  # the aggregate: every label is the constant of the state's behaviour
+    active = np.array([values[env.behaviours[i]] for i in o[:, -len(env.behaviours):].argmax(1)])
+    np.testing.assert_allclose(a, np.repeat(active[:, None], env.action_size, 1), rtol=1e-6)
+    with torch.no_grad():
+        pred = learner.policy(torch.as_tensor(o)).numpy()
+    assert np.abs(pred.mean(1) - active).max() < 0.1  # the student learnt the mixture
+
+
+def test_distill_needs_an_expert_per_behaviour(tmp_path):
+    from hvc_core.skills.distill import expert_paths
+    (tmp_path / "stand.pt").write_bytes(b"")
+    with pytest.raises(FileNotFoundError, match="run.pt"):
+        expert_paths(str(tmp_path), ["stand", "run"])

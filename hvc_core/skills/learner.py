@@ -55,15 +55,19 @@ class TrackingLearner:
         self.steps = 0  # learner updates
 
     # --- supervised pre-training ----------------------------------------------------------
-    def pretrain(self, ref_obs: np.ndarray, ref_next_action: np.ndarray, steps: int | None = None) -> float:
-        """Maximise log π(a* | s*) where a* is the next reference pose as a normalised action."""
+    def pretrain(self, ref_obs: np.ndarray, ref_next_action: np.ndarray, steps: int | None = None,
+                 batch_size: int | None = None) -> float:
+        """Maximise log π(a* | s*) where a* is the next reference pose as a normalised action
+        (or any other labelled action, e.g. an expert's); full batch unless `batch_size`."""
         steps = self.cfg.pretrain_steps if steps is None else steps
         obs = torch.as_tensor(ref_obs, dtype=torch.float32)
         target = torch.as_tensor(ref_next_action, dtype=torch.float32).clamp(-0.999, 0.999)
         opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.pretrain_lr)
+        gen = torch.Generator().manual_seed(self.steps)
         nll = torch.tensor(0.0)
         for _ in range(steps):
-            nll = -gaussian_log_prob(target, self.policy(obs), self.cfg.sigma).mean()
+            idx = slice(None) if batch_size is None else torch.randint(len(obs), (batch_size,), generator=gen)
+            nll = -gaussian_log_prob(target[idx], self.policy(obs[idx]), self.cfg.sigma).mean()
             opt.zero_grad()
             nll.backward()
             opt.step()

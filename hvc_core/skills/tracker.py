@@ -17,6 +17,7 @@ import torch
 from hvc_core.io import write_json_atomic
 from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from hvc_core.runs.metrics import MetricsWriter
+from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
 from hvc_core.skills.networks import GaussianPolicy
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
@@ -45,6 +46,7 @@ class SkillConfig:
     learner: LearnerConfig = LearnerConfig()
     system: SystemConfig = SystemConfig()
     tracking: TrackingConfig = TrackingConfig()
+    distill: DistillConfig = DistillConfig()  # switching controller: expert initialisation
 
 
 def config_to_dict(cfg) -> dict:
@@ -59,6 +61,7 @@ def config_from_dict(d: dict) -> SkillConfig:
     tr = dict(d.get("tracking", {}))
     tr["reward"] = RewardConfig(**tr.get("reward", {}))
     d["tracking"] = TrackingConfig(**tr)
+    d["distill"] = DistillConfig(**d.get("distill", {}))
     return SkillConfig(**d)
 
 
@@ -185,7 +188,8 @@ class SkillTrainer:
         if not resume and (self.run_dir / "checkpoints").exists() and any((self.run_dir / "checkpoints").iterdir()):
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:
-            diffs = [k for k in config_differences(existing[1]["config"], self.cfg_dict) if k not in RESUMABLE_CHANGES]
+            saved = config_to_dict(config_from_dict(existing[1]["config"]))  # fields added since: defaults
+            diffs = [k for k in config_differences(saved, self.cfg_dict) if k not in RESUMABLE_CHANGES]
             if diffs:
                 raise CheckpointError(f"{existing[0]}: config differs from the checkpoint's in {diffs}; "
                                       "resume with the same config")
@@ -200,6 +204,7 @@ class SkillTrainer:
         self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
                          "wall_seconds": 0.0}
         self.pretrain_nll = None
+        self.distill_history: list[dict] = []
         self.stop_requested = False
         replay_state = None
         if existing is not None:
@@ -210,6 +215,8 @@ class SkillTrainer:
         else:
             p_obs, p_act = self.eval_env.perturbed_dataset(cfg.learner.pretrain_episodes, cfg.learner.sigma, cfg.seed)
             self.pretrain_nll = self.learner.pretrain(np.concatenate([ref_obs, p_obs]), np.concatenate([ref_act, p_act]))
+            if cfg.distill.experts:
+                self.distill_history = self._distill_from_experts()
         self.system = ActorLearnerSystem(cfg.system, make_env, (self.cfg_dict, "train"), _PolicyFactory(self.cfg_dict),
                                          self.learner, cfg.learner.unroll, cfg.learner.gamma, obs_size, act_size,
                                          seed=cfg.seed + self.counters["env_steps"], serial=serial,
@@ -220,6 +227,24 @@ class SkillTrainer:
         self.system.env_steps = self.counters["env_steps"]
         self.metrics = MetricsWriter(self.run_dir)
         self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+
+    def _distill_from_experts(self) -> list[dict]:
+        """DAgger from the single-clip skills of the switching controller's behaviours."""
+        cfg = self.cfg
+        if cfg.controller != "switching":
+            raise ValueError(f"distill.experts is for the switching controller, not {cfg.controller!r}")
+        env = make_env(self.cfg_dict, "train", seed=cfg.seed + 7)
+        experts = {}
+        for b, path in expert_paths(cfg.distill.experts, env.behaviours).items():
+            policy, _ = load_policy(path)
+            if policy.norm.mean.numel() != env.observation_size - len(env.behaviours):
+                raise CheckpointError(f"{path}: expert observes {policy.norm.mean.numel()} numbers, the switching "
+                                      f"env gives {env.observation_size - len(env.behaviours)} without its 1-of-k input")
+            experts[b] = policy
+        history = dagger(self.learner.policy, ExpertMixture(experts, env.behaviours), env, cfg.distill,
+                         lambda o, a, n, b: self.learner.pretrain(o, a, steps=n, batch_size=b), seed=cfg.seed)
+        write_json_atomic(self.run_dir / "distill.json", history)
+        return history
 
     def checkpoint(self) -> Path:
         rs = self.system.replay.state()
@@ -271,6 +296,9 @@ class SkillTrainer:
         t_start = time.perf_counter() - c["wall_seconds"]
         if self.pretrain_nll is not None:
             self.metrics.write({"learner_steps": 0, "pretrain_nll": self.pretrain_nll})
+        for row in self.distill_history:
+            self.metrics.write({"learner_steps": 0, "distill_iteration": row["iteration"],
+                                "distill_fraction_tracked": row["fraction_tracked"], "distill_loss": row["loss"]})
         while c["env_steps"] < cfg.steps and not self.stop_requested:
             out = sysm.iterate()
             c["env_steps"] = sysm.env_steps
