@@ -234,3 +234,39 @@ def test_distill_needs_an_expert_per_behaviour(tmp_path):
     (tmp_path / "stand.pt").write_bytes(b"")
     with pytest.raises(FileNotFoundError, match="run.pt"):
         expert_paths(str(tmp_path), ["stand", "run"])
+
+
+def test_blend_seam_hand_computed():
+    from hvc_core.skills.controllers import blend_seam
+    nq = 7 + 2
+    prev = np.zeros((2, nq))
+    prev[:, 3] = 1.0  # identity orientation
+    prev[0, 0], prev[1, 0] = -0.1, 0.0  # moving 0.1 per frame along x
+    prev[:, 2], prev[:, 7:] = 1.0, 1.0
+    seg = np.zeros((6, nq))  # standing still at the seam, lower, turned 0.4 rad, joints at 0
+    seg[:, 2] = 0.8
+    seg[:, 3:7] = [np.cos(0.2), 0, 0, np.sin(0.2)]
+    q = blend_seam(prev, seg, frames=3)  # weights 1/4, 2/4, 3/4
+    np.testing.assert_allclose(np.diff(q[:, 0]), [0.075, 0.05, 0.025, 0, 0])
+    np.testing.assert_allclose(q[:, 1], 0.0)
+    np.testing.assert_allclose(q[:, 2], [0.95, 0.9, 0.85, 0.8, 0.8, 0.8])
+    np.testing.assert_allclose(q[:, 7:], np.repeat([[0.75], [0.5], [0.25], [0], [0], [0]], 2, 1))
+    angles = 2 * np.arctan2(q[:, 6], q[:, 3])
+    np.testing.assert_allclose(angles, [0.1, 0.2, 0.3, 0.4, 0.4, 0.4])
+
+
+def test_switching_seams_keep_root_speed_continuous(shipped_library):
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=2)
+    run_start = env.num_start_frames - 1  # any start; check every seam of several episodes
+    worst = 0.0
+    for f in (0, 100, run_start):
+        env.reset(start_frame=f)
+        speed = np.linalg.norm(env.ref.qvel[:, :2], axis=1)
+        worst = max(worst, np.abs(np.diff(speed)).max())
+        # the reference velocity is consistent with its poses around the seams
+        dt = 1.0 / env.clip.frame_rate
+        central = (env.ref.qpos[2:, :2] - env.ref.qpos[:-2, :2]) / (2 * dt)
+        assert np.abs(central - env.ref.qvel[1:-1, :2]).max() < 0.5
+    within = max(np.abs(np.diff(np.linalg.norm(c.qvel[:, :2], axis=1))).max() for c in env.segments.values())
+    assert worst <= within + 0.05  # m/s per frame: seams change speed no faster than the clips do

@@ -8,8 +8,11 @@ Both are tracking environments whose episode reference is built at reset:
   rate is u·`turn_rate_per_unit` rad/s.
 - Switching: a Markov process over behaviours along a designed transition graph (a JSON
   file); each behaviour is a clip segment (one gait cycle for cyclic clips), placed so that
-  its start root pose continues the previous segment's end (position and heading), with a
-  short linear joint blend at the seam. Switches happen at segment ends. A 1-of-k input
+  its start root pose continues the previous segment's end (position and heading), and a
+  kinematic blend at the seam (8 frames, longer where the root speed changes by more than
+  6 m/s² allows) carries root velocity, height, orientation and joint angles across
+  (`blend_seam`); velocities and posed features are then derived from the
+  blended episode as for a clip. Switches happen at segment ends. A 1-of-k input
   names the current behaviour. Episodes start at a random frame of a random behaviour.
 """
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from hvc_core.io import read_json
+from hvc_core.mocap.clip import finite_difference_qvel
 from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
 
 STEER_RANGE = 1.5
@@ -109,12 +113,13 @@ class SwitchingEnv(TrackingEnv):
     """A tracking env over a sequence of behaviour segments; `clip` is the first behaviour's."""
 
     def __init__(self, clips: dict, graph: dict, config, seed: int = 0, segments_per_episode: int = 6,
-                 blend_frames: int = 4, **kw):
+                 blend_frames: int = 8, max_accel: float = 6.0, **kw):
         self.graph = graph
         self.behaviours = list(graph["behaviours"])
         self.num_inputs = len(self.behaviours)
         self.segments_per_episode = segments_per_episode
         self.blend_frames = blend_frames
+        self.max_accel = max_accel  # m/s²: longest root speed change per second a seam may ask for
         first = clips[graph["behaviours"][self.behaviours[0]]]
         super().__init__(first, config, seed=seed, start_frames=[0], **kw)
         rate = self.clip.frame_rate
@@ -125,6 +130,13 @@ class SwitchingEnv(TrackingEnv):
             self.segments[b] = c
         self.start_frames = np.arange(self.num_start_frames)
         self.sequence: list[str] = []
+
+    def seam_frames(self, prev: np.ndarray, nxt: np.ndarray) -> int:
+        """Blend length at a seam: `blend_frames`, or longer where the root speed changes by
+        more than `max_accel` allows in that time (e.g. from a run into a stand)."""
+        rate = self.clip.frame_rate
+        dv = abs(np.linalg.norm(prev[-1, :2] - prev[-2, :2]) - np.linalg.norm(nxt[1, :2] - nxt[0, :2])) * rate
+        return max(self.blend_frames, int(np.ceil(dv / self.max_accel * rate)))
 
     def _segment_starts(self) -> np.ndarray:
         """For each behaviour (in order), the first start frame that begins in it."""
@@ -159,32 +171,38 @@ class SwitchingEnv(TrackingEnv):
     def episode_reference(self, start_frame: int) -> EpisodeReference:
         b, first = self.start_of(start_frame)
         parts, seq = [], []
-        origin, heading, last_joints = None, None, None
+        prev = None  # the previous segment's poses
         for s in range(self.segments_per_episode):
             seq.append(b)
             clip = self.segments[b]
             j = first if s == 0 else 0
             d = loop_clip(clip, j, (clip.num_frames + 1 if clip.cyclic else clip.num_frames) - j)
-            if origin is not None:
-                dyaw = heading - _heading(d["qpos"][0, 3:7])
-                target = np.r_[origin[:2], d["qpos"][0, 2]]
+            if prev is not None:
+                dyaw = _heading(prev[-1, 3:7]) - _heading(d["qpos"][0, 3:7])
+                target = np.r_[prev[-1, :2], d["qpos"][0, 2]]
                 d = _rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
-                if last_joints is not None:
-                    m = min(self.blend_frames, len(d["qpos"]))
-                    w = (np.arange(m) + 1) / (m + 1)
-                    d["qpos"][:m, 7:] = (1 - w[:, None]) * last_joints + w[:, None] * d["qpos"][:m, 7:]
+                blend = self.seam_frames(prev[-2:], d["qpos"][:2])
+                d["qpos"] = blend_seam(prev[-2:], d["qpos"], blend)
+            d["blended"] = np.zeros(len(d["qpos"]), bool)
+            if prev is not None:  # the blend and the frame before the seam change velocities
+                d["blended"][:blend] = True
+                parts[-1]["blended"][-1] = True
             one_hot = np.zeros((len(d["qpos"]), len(self.behaviours)))
             one_hot[:, self.behaviours.index(b)] = 1.0
             d["inputs"] = one_hot
             # the last frame of a segment is the first of the next: keep it only at the end
             keep = slice(0, len(d["qpos"]) - 1) if s < self.segments_per_episode - 1 else slice(None)
             parts.append({k: v[keep] for k, v in d.items() if k != "k"})
-            origin, heading = d["qpos"][-1, :3], _heading(d["qpos"][-1, 3:7])
-            last_joints = d["qpos"][-1, 7:]
+            prev = d["qpos"]
             b = self._next(b)
         self.sequence = seq
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        return EpisodeReference(cat["qpos"], cat["qvel"], cat["end_effectors"], cat["gyro"], cat["body_vel"],
+        # around seams, velocities are re-derived from the blended poses (central differences,
+        # as for a clip, SPEC §2); the posed features are re-derived everywhere
+        qvel, fd = cat["qvel"].copy(), cat["blended"]
+        qvel[fd] = finite_difference_qvel(self.sim.model, cat["qpos"], 1.0 / self.clip.frame_rate)[fd]
+        f = self.poser.features(cat["qpos"], qvel)
+        return EpisodeReference(cat["qpos"], qvel, f["end_effectors"], f["gyro"], f["body_vel"],
                                 cat["phase"], cat["inputs"])
 
     def reference_dataset(self) -> tuple[np.ndarray, np.ndarray]:
@@ -198,6 +216,28 @@ class SwitchingEnv(TrackingEnv):
                 act.append(self.humanoid.pose_to_ctrl(self.ref.qpos[t + 1, self.humanoid.joint_qpos]))
         self.reset()
         return np.array(obs), np.array(act, np.float32)
+
+
+def blend_seam(prev: np.ndarray, seg: np.ndarray, frames: int) -> np.ndarray:
+    """Kinematic blend from the end of one segment into the next (whose first pose sits where
+    `prev[-1]` is, same heading): over `frames` frames with weights w = i/(frames+1), the
+    root's per-frame ground displacement goes from the previous segment's last one to the new
+    segment's own, the root height and orientation (slerp) and the joint angles from the
+    previous end pose to the new segment's. `prev` holds the last two poses before the seam."""
+    q = seg.copy()
+    m = min(frames, len(q))
+    w = (np.arange(m) + 1) / (m + 1)
+    last, last_step = prev[-1], prev[-1, :2] - prev[-2, :2]
+    steps = np.diff(seg[:, :2], axis=0)
+    k = min(m, len(steps))
+    steps[:k] = (1 - w[:k, None]) * last_step + w[:k, None] * steps[:k]
+    q[1:, :2] = q[0, :2] + np.cumsum(steps, axis=0)
+    q[:m, 2] = (1 - w) * last[2] + w * seg[:m, 2]
+    r_last = Rotation.from_quat(last[[4, 5, 6, 3]])
+    rel = (r_last.inv() * Rotation.from_quat(seg[:m][:, [4, 5, 6, 3]])).as_rotvec()
+    q[:m, 3:7] = (r_last * Rotation.from_rotvec(rel * w[:, None])).as_quat()[:, [3, 0, 1, 2]]
+    q[:m, 7:] = (1 - w[:, None]) * last[7:] + w[:, None] * seg[:m, 7:]
+    return q
 
 
 def make_controller_env(cfg, lib: dict, seed: int):
