@@ -143,6 +143,8 @@ def cmd_train_ll(args) -> int:
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
     if args.eta is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
+    if args.critic_warmup is not None:
+        cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, critic_warmup=args.critic_warmup))
     if args.experts:
         if args.controller != "switching":
             raise CliError("--experts: only the switching controller is initialised from experts")
@@ -346,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
     tll.add_argument("--eta", type=float, help="KL weight η of eq. 3 (default: the config's)")
+    tll.add_argument("--critic-warmup", type=int, help="learner updates that train only the critic before the "
+                                                        "actor moves (for a pre-trained or distilled actor)")
     tll.add_argument("--experts", help="switching: initialise by DAgger from these single-clip skills "
                                        "('zoo' or a folder of <behaviour>.pt)")
     tll.add_argument("--seed", type=int, default=0)

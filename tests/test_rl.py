@@ -124,3 +124,24 @@ def test_replay_ring_buffer_and_shapes():
     rb2 = TrajectoryReplay(3, {"x": ((2,), np.float32)})
     rb2.load_state(st)
     assert np.array_equal(rb2.data["x"], rb.data["x"]) and rb2.cursor == rb.cursor
+
+
+def test_critic_warmup_holds_the_actor_still():
+    from hvc_core.skills.learner import LearnerConfig, TrackingLearner
+    rng = np.random.default_rng(0)
+    B, T, O, A = 4, 3, 5, 2
+    batch = {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
+             "action": rng.uniform(-0.5, 0.5, size=(B, T, A)).astype(np.float32),
+             "reward": rng.uniform(size=(B, T)).astype(np.float32),
+             "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
+             "log_mu": np.zeros((B, T), np.float32)}
+    learner = TrackingLearner(O, A, LearnerConfig(hidden=(8,), critic_warmup=2, target_period=100))
+    pi0 = [p.detach().clone() for p in learner.policy.parameters()]
+    q0 = [p.detach().clone() for p in learner.q.parameters()]
+    for _ in range(2):
+        info = learner.update(batch)
+        assert info["actor_loss"] == 0.0
+    assert all(torch.equal(a, b) for a, b in zip(pi0, learner.policy.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(q0, learner.q.parameters()))
+    learner.update(batch)  # the third update moves the actor
+    assert not all(torch.equal(a, b) for a, b in zip(pi0, learner.policy.parameters()))

@@ -34,6 +34,7 @@ class LearnerConfig:
     pretrain_steps: int = 1000
     pretrain_episodes: int = 40  # noisy open-loop rollouts added to the reference states
     pretrain_lr: float = 1e-3
+    critic_warmup: int = 0  # learner updates that train only Q (a pre-trained actor waits for its critic)
 
 
 class TrackingLearner:
@@ -101,22 +102,25 @@ class TrackingLearner:
         critic_loss.backward()
         self.opt_critic.step()
 
-        mean = self.policy(obs_t)
-        flat_mask = mask.T.reshape(-1)
-        valid = flat_mask > 0
-        actor_loss, info = svg0_actor_loss(self.q, obs_t.reshape(-1, obs.shape[-1])[valid],
-                                           mean.reshape(-1, mean.shape[-1])[valid],
-                                           tgt_mean[:, :-1].reshape(-1, mean.shape[-1])[valid], cfg.sigma, cfg.eta)
-        self.opt_actor.zero_grad()
-        actor_loss.backward()
-        self.opt_actor.step()
-        self.q.zero_grad(set_to_none=True)  # the actor loss left gradients on Q; never applied
-
+        info = {"critic_loss": critic_loss.item(), "q_mean": q.mean().item(),
+                "target_mean": target.mean().item(), "trace_mean": c.mean().item(), "actor_loss": 0.0, "kl": 0.0}
+        if self.steps >= cfg.critic_warmup:
+            mean = self.policy(obs_t)
+            flat_mask = mask.T.reshape(-1)
+            valid = flat_mask > 0
+            actor_loss, kl_info = svg0_actor_loss(self.q, obs_t.reshape(-1, obs.shape[-1])[valid],
+                                                  mean.reshape(-1, mean.shape[-1])[valid],
+                                                  tgt_mean[:, :-1].reshape(-1, mean.shape[-1])[valid],
+                                                  cfg.sigma, cfg.eta)
+            self.opt_actor.zero_grad()
+            actor_loss.backward()
+            self.opt_actor.step()
+            self.q.zero_grad(set_to_none=True)  # the actor loss left gradients on Q; never applied
+            info.update(actor_loss=actor_loss.item(), kl=kl_info["kl"])
         self.steps += 1
         self.target_policy.step()
         self.target_q.step()
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_mean": q.mean().item(),
-                "target_mean": target.mean().item(), "kl": info["kl"], "trace_mean": c.mean().item()}
+        return info
 
     # --- state ------------------------------------------------------------------------------
     def state(self) -> dict:
