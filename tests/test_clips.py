@@ -109,3 +109,11 @@ def test_resampled_clip_keeps_motion(importer, shipped_library):
     s0 = np.abs(clip.qvel[:, h.joint_qvel]).mean()
     s1 = np.abs(fast.qvel[:, h.joint_qvel]).mean()
     assert s1 == pytest.approx(s0, rel=0.1)
+
+
+def test_summary_mean_joint_speed_leaves_the_root_out():
+    qvel = np.zeros((2, 6 + 3))
+    qvel[:, :6] = 100.0  # root velocities: not joints
+    qvel[0, 6:] = [1.0, -2.0, 3.0]
+    clip = Clip("c", "c.bvh", "run", 30.0, np.zeros((2, 7 + 3)), qvel)
+    assert clip.summary()["mean_joint_speed_rad_s"] == 1.0  # (1 + 2 + 3 + 0 + 0 + 0) / 6

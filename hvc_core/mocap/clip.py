@@ -53,7 +53,9 @@ class Clip:
                 "frames": self.num_frames, "frame_rate": self.frame_rate,
                 "duration_s": round(self.duration_s, 4), "cyclic": bool(self.cyclic),
                 "fit_error_mean_m": round(float(self.fit_error_mean), 5),
-                "fit_error_max_m": round(float(self.fit_error_max), 5)}
+                "fit_error_max_m": round(float(self.fit_error_max), 5),
+                # mean |joint velocity| over frames and joints (the free root's 6 dofs left out)
+                "mean_joint_speed_rad_s": round(float(np.abs(self.qvel[:, 6:]).mean()), 3)}
 
     def resampled(self, rate: float, poser: "ReferencePoser") -> "Clip":
         """The same motion at another frame rate (poses interpolated, velocities and features
