@@ -270,3 +270,24 @@ def test_switching_seams_keep_root_speed_continuous(shipped_library):
         assert np.abs(central - env.ref.qvel[1:-1, :2]).max() < 0.5
     within = max(np.abs(np.diff(np.linalg.norm(c.qvel[:, :2], axis=1))).max() for c in env.segments.values())
     assert worst <= within + 0.05  # m/s per frame: seams change speed no faster than the clips do
+
+
+def test_trainer_distills_from_the_zoo_and_counts_its_steps(tmp_path):
+    from hvc_core.skills.distill import DistillConfig
+    cfg = SkillConfig(controller="switching", steps=1, eval_episodes=2,
+                      distill=DistillConfig(experts="zoo", iterations=1, steps_per_iteration=60, updates_per_iteration=5))
+    tr = SkillTrainer(cfg, tmp_path / "sw", serial=True, progress=False)
+    try:
+        history = json.loads((tmp_path / "sw" / "distill.json").read_text())
+        assert history == tr.distill_history and history[0]["driver"] == "experts"
+        assert tr.counters["env_steps"] == history[0]["states"] >= 60
+        res = tr.train()
+    finally:
+        tr.close()
+    assert res["env_steps"] == history[0]["states"]  # no RL step was asked for
+    rows = [json.loads(line) for line in (tmp_path / "sw" / "metrics.jsonl").read_text().splitlines()]
+    assert any(r.get("distill_iteration") == 0 for r in rows)
+    with pytest.raises(ValueError, match="switching controller"):
+        SkillTrainer(SkillConfig(controller="clip", clip="09_04", steps=1,
+                                 distill=DistillConfig(experts="zoo", iterations=1, steps_per_iteration=10)),
+                     tmp_path / "clip", serial=True, progress=False)

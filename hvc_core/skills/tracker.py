@@ -179,6 +179,8 @@ class SkillTrainer:
     def __init__(self, cfg: SkillConfig, run_dir: str | Path, resume: bool = False, serial: bool = False,
                  ray_address: str | None = None, progress: bool = True):
         self.cfg, self.run_dir = cfg, Path(run_dir)
+        if cfg.distill.experts and cfg.controller != "switching":
+            raise ValueError(f"distill.experts is for the switching controller, not {cfg.controller!r}")
         self.cfg_dict = config_to_dict(cfg)
         self.progress = progress
         existing = latest_checkpoint(self.run_dir) if resume else None
@@ -216,7 +218,11 @@ class SkillTrainer:
             p_obs, p_act = self.eval_env.perturbed_dataset(cfg.learner.pretrain_episodes, cfg.learner.sigma, cfg.seed)
             self.pretrain_nll = self.learner.pretrain(np.concatenate([ref_obs, p_obs]), np.concatenate([ref_act, p_act]))
             if cfg.distill.experts:
+                t0 = time.perf_counter()
                 self.distill_history = self._distill_from_experts()
+                # distillation's env interaction and time count like any other training
+                self.counters["env_steps"] = self.distill_history[-1]["states"]
+                self.counters["wall_seconds"] = time.perf_counter() - t0
         self.system = ActorLearnerSystem(cfg.system, make_env, (self.cfg_dict, "train"), _PolicyFactory(self.cfg_dict),
                                          self.learner, cfg.learner.unroll, cfg.learner.gamma, obs_size, act_size,
                                          seed=cfg.seed + self.counters["env_steps"], serial=serial,
@@ -231,8 +237,6 @@ class SkillTrainer:
     def _distill_from_experts(self) -> list[dict]:
         """DAgger from the single-clip skills of the switching controller's behaviours."""
         cfg = self.cfg
-        if cfg.controller != "switching":
-            raise ValueError(f"distill.experts is for the switching controller, not {cfg.controller!r}")
         env = make_env(self.cfg_dict, "train", seed=cfg.seed + 7)
         experts = {}
         for b, path in expert_paths(cfg.distill.experts, env.behaviours).items():
