@@ -156,8 +156,9 @@ class SwitchingEnv(TrackingEnv):
 
     def start_of(self, start_frame: int) -> tuple[str, int]:
         """The behaviour and its frame that a start frame names."""
-        i = int(np.searchsorted(self._segment_starts(), start_frame, side="right")) - 1
-        return self.behaviours[i], int(start_frame - self._segment_starts()[i])
+        starts = self._segment_starts()
+        i = int(np.searchsorted(starts, start_frame, side="right")) - 1
+        return self.behaviours[i], int(start_frame - starts[i])
 
     @property
     def last_frame(self) -> int:
@@ -177,15 +178,14 @@ class SwitchingEnv(TrackingEnv):
             clip = self.segments[b]
             j = first if s == 0 else 0
             d = loop_clip(clip, j, (clip.num_frames + 1 if clip.cyclic else clip.num_frames) - j)
+            d["blended"] = np.zeros(len(d["qpos"]), bool)
             if prev is not None:
                 dyaw = _heading(prev[-1, 3:7]) - _heading(d["qpos"][0, 3:7])
                 target = np.r_[prev[-1, :2], d["qpos"][0, 2]]
                 d = _rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
                 blend = self.seam_frames(prev[-2:], d["qpos"][:2])
                 d["qpos"] = blend_seam(prev[-2:], d["qpos"], blend)
-            d["blended"] = np.zeros(len(d["qpos"]), bool)
-            if prev is not None:  # the blend and the frame before the seam change velocities
-                d["blended"][:blend] = True
+                d["blended"][:blend] = True  # the blend and the frame before the seam change velocities
                 parts[-1]["blended"][-1] = True
             one_hot = np.zeros((len(d["qpos"]), len(self.behaviours)))
             one_hot[:, self.behaviours.index(b)] = 1.0
