@@ -92,10 +92,53 @@ def test_switching_starts_anywhere_in_any_behaviour(shipped_library):
     run = env.segments["run"]
     np.testing.assert_allclose(env.ref.qpos[0, 7:], run.qpos[5, 7:])  # starts in that pose
     np.testing.assert_allclose(env.sim.data.qvel, run.qvel[5])  # and velocity
-    # the first segment ends at the end of the cycle: then the next behaviour's one-hot
-    switch = run.num_frames - 5
+    # the first segment runs from frame 5 round the cycle to the exit frame of its transition
+    nxt = env.sequence[1]
+    exit_ = env.cuts[("run", nxt)][0]
+    switch = env.segment_frames("run", 5, exit_)
+    assert env.seams[0] == (switch, "run", nxt)
+    assert run.num_frames // 2 <= switch < 3 * run.num_frames // 2
     assert env.ref.inputs[switch - 1, env.behaviours.index("run")] == 1
-    assert env.ref.phase[switch - 1] == pytest.approx((run.num_frames - 1) / run.num_frames)
+    assert env.ref.inputs[switch, env.behaviours.index(nxt)] == 1
+    assert env.ref.phase[switch - 1] == pytest.approx(((5 + switch - 1) % run.num_frames) / run.num_frames)
+
+
+def _toy_clip(qpos_joints, cyclic):
+    from types import SimpleNamespace
+    q = np.zeros((len(qpos_joints), 8))
+    q[:, 7] = qpos_joints
+    v = np.zeros((len(qpos_joints), 7))
+    v[:, 6] = np.gradient(qpos_joints) * 10.0
+    return SimpleNamespace(qpos=q, qvel=v, num_frames=len(q), cyclic=cyclic)
+
+
+def test_transition_cut_finds_the_matching_gait_points():
+    from hvc_core.skills.controllers import transition_cut
+    n = 20
+    cycle = _toy_clip(np.sin(2 * np.pi * np.arange(n) / n), cyclic=True)
+    # a turn clip that begins a quarter cycle in (frame 5's pose and velocity) and ends at frame 13's
+    turn = _toy_clip(np.sin(2 * np.pi * (np.arange(11) + 5) / n + 0.0), cyclic=False)
+    turn.qvel[:, 6] = cycle.qvel[(np.arange(11) + 5) % n, 6]
+    exit_, entry, d = transition_cut(cycle, turn)
+    assert (exit_, entry) == (5, 0) and d == pytest.approx(0.0, abs=1e-12)
+    exit_, entry, d = transition_cut(turn, cycle)  # left within its last 30 %: frames 7..10
+    assert 7 <= exit_ <= 10 and entry == exit_ + 5 and d == pytest.approx(0.0, abs=1e-12)
+    exit_, entry, _ = transition_cut(turn, turn)  # a clip into itself: its end into its start
+    assert exit_ >= 7 and entry <= 3
+    assert transition_cut(cycle, cycle, same=True) == (0, 0, 0.0)  # a cycle continues its loop
+
+
+def test_switching_seams_join_matched_gait_points(shipped_library):
+    from hvc_core.skills.controllers import gait_pose
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=0)
+    for (a, b), (exit_, entry, d) in env.cuts.items():
+        ca, cb = env.segments[a], env.segments[b]
+        assert d == pytest.approx(np.abs(gait_pose(ca, exit_) - gait_pose(cb, entry)).mean())
+        # no worse than cutting at the clip boundaries (cycle end / clip end into clip start)
+        naive = np.abs(gait_pose(ca, 0 if ca.cyclic else ca.num_frames - 1) - gait_pose(cb, 0)).mean()
+        assert d <= naive + 1e-12
+        assert (exit_, entry) == (0, 0) or a != b or not ca.cyclic
 
 
 def test_transition_file_errors(tmp_path):
@@ -291,3 +334,22 @@ def test_trainer_distills_from_the_zoo_and_counts_its_steps(tmp_path):
         SkillTrainer(SkillConfig(controller="clip", clip="09_04", steps=1,
                                  distill=DistillConfig(experts="zoo", iterations=1, steps_per_iteration=10)),
                      tmp_path / "clip", serial=True, progress=False)
+
+
+def test_switching_evaluation_says_where_it_falls(shipped_library):
+    from hvc_core.skills.tracker import evaluate
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=1)
+    env.start_frames = env.start_frames[::9]
+    limp = _ConstantExpert(0.0, env.action_size)  # holds every joint at mid-range: falls soon
+    res = evaluate(limp, env, episodes=len(env.start_frames))
+    seg = res["segments"]
+    starts = sum(v["entered"] for k, v in seg.items() if k.startswith("start->"))
+    assert starts == len(env.start_frames)  # every episode enters its first segment
+    for k, v in seg.items():
+        a, b = k.split("->")
+        assert a == "start" or graph["transitions"][a].get(b, 0) > 0
+        assert 0 <= v["fell"] <= v["entered"]
+    falls = sum(v["fell"] for v in seg.values())
+    assert falls >= 1 and res["fraction_tracked"] < 1.0
+    assert falls <= len(env.start_frames)

@@ -7,9 +7,11 @@ Both are tracking environments whose episode reference is built at reset:
   The steering input u ∈ [−1.5, 1.5] (held for a cycle) is an extra policy input; the turn
   rate is u·`turn_rate_per_unit` rad/s.
 - Switching: a Markov process over behaviours along a designed transition graph (a JSON
-  file); each behaviour is a clip segment (one gait cycle for cyclic clips), placed so that
-  its start root pose continues the previous segment's end (position and heading), and a
-  kinematic blend at the seam (8 frames, longer where the root speed changes by more than
+  file); each behaviour is a clip segment, cut to begin and end at similar points of the
+  gait (paper §2.2: for every permitted transition a → b, the exit frame of a and entry
+  frame of b whose poses match best, `transition_cut`; a cyclic segment runs about one gait
+  cycle from its entry to its exit), placed so that its start root pose continues the
+  previous segment's end (position and heading), and a kinematic blend at the seam (8 frames, longer where the root speed changes by more than
   6 m/s² allows) carries root velocity, height, orientation and joint angles across
   (`blend_seam`); velocities and posed features are then derived from the
   blended episode as for a clip. Switches happen at segment ends. A 1-of-k input
@@ -106,7 +108,36 @@ def load_transitions(path: str | Path) -> dict:
             raise ValueError(f"{path}: field 'transitions.{a}' names behaviours outside {names}")
         if not row or min(row.values()) < 0 or sum(row.values()) <= 0:
             raise ValueError(f"{path}: field 'transitions.{a}' must have non-negative weights with a positive sum")
+    w = g.get("cut_window", 0.3)
+    if not isinstance(w, (int, float)) or not 0.0 < w <= 0.5:
+        raise ValueError(f"{path}: field 'cut_window' must be a number in (0, 0.5], got {w!r}")
     return g
+
+
+def gait_pose(clip, frames) -> np.ndarray:
+    """What two poses are compared on to find similar gait points: joint angles and joint
+    velocities (scaled by 0.1 s, so 1 rad/s weighs as 0.1 rad), which tell the phase of a
+    gait (which leg swings, and which way) where angles alone can look alike."""
+    return np.concatenate([clip.qpos[frames, 7:], 0.1 * clip.qvel[frames, 6:]], axis=-1)
+
+
+def transition_cut(a, b, same: bool = False, window: float = 0.3) -> tuple[int, int, float]:
+    """(exit frame of clip a, entry frame of clip b, pose distance) of the best-matching pair.
+    A cyclic clip may be left or entered at any frame of its cycle; a non-cyclic one is left
+    within its last `window` and entered within its first `window` (of its frames), so each
+    segment keeps most of its clip. A cyclic clip continuing itself (`same`) keeps its loop:
+    (0, 0). The distance is the mean absolute difference of `gait_pose`."""
+    if same and a.cyclic:
+        return 0, 0, 0.0
+    def frames(c, exit_):
+        if c.cyclic:
+            return np.arange(c.num_frames)
+        w = max(1, int(round(window * (c.num_frames - 1))))
+        return np.arange(c.num_frames - 1 - w, c.num_frames) if exit_ else np.arange(0, w + 1)
+    xs, es = frames(a, True), frames(b, False)
+    d = np.abs(gait_pose(a, xs)[:, None, :] - gait_pose(b, es)[None, :, :]).mean(-1)
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return int(xs[i]), int(es[j]), float(d[i, j])
 
 
 class SwitchingEnv(TrackingEnv):
@@ -128,8 +159,12 @@ class SwitchingEnv(TrackingEnv):
             c = clips[cid]
             c = c if abs(c.frame_rate - rate) < 1e-9 else c.resampled(rate, self.poser)
             self.segments[b] = c
+        window = float(graph.get("cut_window", 0.3))
+        self.cuts = {(a, b): transition_cut(self.segments[a], self.segments[b], a == b, window)
+                     for a, row in graph["transitions"].items() for b, w in row.items() if w > 0}
         self.start_frames = np.arange(self.num_start_frames)
         self.sequence: list[str] = []
+        self.seams: list[tuple[int, str, str]] = []  # (episode step, from, to) of the last reset
 
     def seam_frames(self, prev: np.ndarray, nxt: np.ndarray) -> int:
         """Blend length at a seam: `blend_frames`, or longer where the root speed changes by
@@ -162,7 +197,19 @@ class SwitchingEnv(TrackingEnv):
 
     @property
     def last_frame(self) -> int:
-        return sum(self.segments[b].num_frames for b in self.behaviours) * self.segments_per_episode
+        """A bound on an episode's frames (a cyclic segment lasts under 1.5 cycles)."""
+        return 2 * max(self.segments[b].num_frames for b in self.behaviours) * self.segments_per_episode
+
+    def segment_frames(self, b: str, entry: int, exit_: int) -> int:
+        """Steps of a segment of b from frame `entry` to its exit frame: for a cyclic clip the
+        way round the cycle to `exit_`, at least half a cycle (so about one gait cycle); for
+        a non-cyclic one up to `exit_`, or to the clip end when the entry lies past it."""
+        clip = self.segments[b]
+        n = clip.num_frames
+        if clip.cyclic:
+            steps = (exit_ - entry) % n
+            return steps + n if steps < n // 2 else steps
+        return exit_ - entry if exit_ > entry else n - 1 - entry
 
     def _next(self, b: str) -> str:
         row = self.graph["transitions"][b]
@@ -170,14 +217,15 @@ class SwitchingEnv(TrackingEnv):
         return str(self.rng.choice(names, p=w / w.sum()))
 
     def episode_reference(self, start_frame: int) -> EpisodeReference:
-        b, first = self.start_of(start_frame)
-        parts, seq = [], []
+        b, entry = self.start_of(start_frame)
+        parts, seq, seams, t = [], [], [], 0
         prev = None  # the previous segment's poses
         for s in range(self.segments_per_episode):
             seq.append(b)
-            clip = self.segments[b]
-            j = first if s == 0 else 0
-            d = loop_clip(clip, j, (clip.num_frames + 1 if clip.cyclic else clip.num_frames) - j)
+            nxt = self._next(b)
+            exit_, next_entry, _ = self.cuts[(b, nxt)]
+            steps = self.segment_frames(b, entry, exit_)
+            d = loop_clip(self.segments[b], entry, steps + 1)
             d["blended"] = np.zeros(len(d["qpos"]), bool)
             if prev is not None:
                 dyaw = _heading(prev[-1, 3:7]) - _heading(d["qpos"][0, 3:7])
@@ -194,8 +242,11 @@ class SwitchingEnv(TrackingEnv):
             keep = slice(0, len(d["qpos"]) - 1) if s < self.segments_per_episode - 1 else slice(None)
             parts.append({k: v[keep] for k, v in d.items() if k != "k"})
             prev = d["qpos"]
-            b = self._next(b)
-        self.sequence = seq
+            t += steps
+            if s < self.segments_per_episode - 1:
+                seams.append((t, b, nxt))
+            b, entry = nxt, next_entry
+        self.sequence, self.seams = seq, seams
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         # around seams, velocities are re-derived from the blended poses (central differences,
         # as for a clip, SPEC §2); the posed features are re-derived everywhere

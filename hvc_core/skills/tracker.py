@@ -132,11 +132,14 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 # --- evaluation ----------------------------------------------------------------------------
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts (spread
-    evenly over the env's start frames)."""
+    evenly over the env's start frames). For an env with seams (the switching controller),
+    also `segments`: for each way into a segment ("start->b" or "a->b"), how many segments
+    were entered that way and how many of them ended in a fall, i.e. where it falls."""
     starts = list(env.start_frames)
     if episodes < len(starts):
         starts = [starts[(i * len(starts)) // episodes] for i in range(episodes)]
     fracs, rewards, lengths, energies, logs, headings = [], [], [], {}, [], []
+    segments: dict[str, dict[str, int]] = {}
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
         ep_r, n, budget = [], 0, env.episode_budget
@@ -159,6 +162,11 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
             if res.done:
                 break
         fracs.append(min(1.0, n / max(budget, 1)))
+        if getattr(env, "seams", None) is not None:
+            ways = [f"start->{env.sequence[0]}"] + [f"{a}->{b}" for t, a, b in env.seams if t < n]
+            for w in ways:
+                segments.setdefault(w, {"entered": 0, "fell": 0})["entered"] += 1
+            segments[ways[-1]]["fell"] += int(res.terminated)
         rewards.append(float(np.mean(ep_r)))
         lengths.append(n)
         logs.append(ep_log)
@@ -166,6 +174,8 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
            "episode_length": float(np.mean(lengths)),
            **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
            "heading_error": float(np.mean(headings))}
+    if segments:
+        out["segments"] = dict(sorted(segments.items()))
     if record:
         out["logs"] = logs
     return out
