@@ -149,6 +149,12 @@ def cmd_train_ll(args) -> int:
         if args.controller != "switching":
             raise CliError("--experts: only the switching controller is initialised from experts")
         cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, experts=args.experts))
+    if args.distill_iterations is not None:
+        if not cfg.distill.experts:
+            raise CliError("--distill-iterations: give --experts too")
+        if args.distill_iterations < 1:
+            raise CliError(f"--distill-iterations must be at least 1, got {args.distill_iterations}")
+        cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, iterations=args.distill_iterations))
     if args.eval_every:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
                                   log_every=max(100, args.eval_every // 10))
@@ -352,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "actor moves (for a pre-trained or distilled actor)")
     tll.add_argument("--experts", help="switching: initialise by DAgger from these single-clip skills "
                                        "('zoo' or a folder of <behaviour>.pt)")
+    tll.add_argument("--distill-iterations", type=int, help="DAgger iterations with --experts (default 6: "
+                     "the experts drive the first, the student the rest)")
     tll.add_argument("--seed", type=int, default=0)
     tll.add_argument("--json", action="store_true")
     tll.set_defaults(func=cmd_train_ll)

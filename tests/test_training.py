@@ -211,3 +211,16 @@ def test_learner_fits_q_on_a_fixed_batch():
     for _ in range(300):
         last = lr.update(batch)["critic_loss"]
     assert last < 0.5 * first
+
+
+def test_train_ll_distill_flags_are_checked(tmp_path, capsys):
+    from hvc_core.cli import main
+    run = str(tmp_path / "r")
+    assert main(["train-ll", "--controller", "switching", "--run", run, "--distill-iterations", "3"]) == 2
+    assert "--distill-iterations: give --experts too" in capsys.readouterr().err
+    assert main(["train-ll", "--controller", "switching", "--run", run, "--experts", "zoo",
+                 "--distill-iterations", "0"]) == 2
+    assert "at least 1, got 0" in capsys.readouterr().err
+    assert main(["train-ll", "--clip", "09_04", "--run", run, "--experts", "zoo"]) == 2
+    assert "only the switching controller" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # refused before anything is written
