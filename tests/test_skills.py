@@ -353,3 +353,18 @@ def test_switching_evaluation_says_where_it_falls(shipped_library):
     falls = sum(v["fell"] for v in seg.values())
     assert falls >= 1 and res["fraction_tracked"] < 1.0
     assert falls <= len(env.start_frames)
+
+
+def test_evaluation_splits_joint_velocity_error_by_body_part(shipped_library):
+    from hvc_core.skills.tracker import evaluate
+    from hvc_core.tracking.env import TrackingEnv
+    env = TrackingEnv(shipped_library["09_04"], TrackingConfig())
+    parts = env.humanoid.joint_parts()
+    assert {p: len(i) for p, i in parts.items()} == {"legs": 12, "arms": 12, "trunk": 18, "hands_toes": 14}
+    names = {p: [env.humanoid.joint_names[j] for j in i] for p, i in parts.items()}
+    assert "ltibiarx" in names["legs"] and "rhumerusry" in names["arms"] and "rthumbrx" in names["hands_toes"]
+    env.start_frames = env.start_frames[:3]
+    res = evaluate(_ConstantExpert(0.0, env.action_size), env, episodes=3)
+    shares = [res[f"energy_qvel_{p}"] for p in parts]
+    assert min(shares) > 0
+    assert sum(shares) == pytest.approx(res["energy_qvel"], rel=1e-9)

@@ -22,6 +22,13 @@ PREFIX = "walker/"
 CONTACT_ALLOWED_BODIES = ("lfoot", "ltoes", "rfoot", "rtoes", "lhand", "lfingers", "lthumb",
                           "rhand", "rfingers", "rthumb", "lwrist", "rwrist")
 END_EFFECTORS = ("rradius", "lradius", "rfoot", "lfoot")  # dm_control's end effectors
+# Body parts for per-part diagnostics: the name stems of the hinge joints in each.
+BODY_PARTS = {
+    "legs": ("femur", "tibia", "foot"),
+    "arms": ("clavicle", "humerus", "radius"),
+    "trunk": ("lowerback", "upperback", "thorax", "lowerneck", "upperneck", "head"),
+    "hands_toes": ("wrist", "hand", "fingers", "thumb", "toes"),
+}
 APPENDAGES = END_EFFECTORS + ("head",)
 
 
@@ -132,6 +139,16 @@ class Humanoid:
     @property
     def num_joints(self) -> int:
         return len(self.joint_qpos)
+
+    def joint_parts(self) -> dict[str, np.ndarray]:
+        """Indices (into the hinge joints) of each body part of `BODY_PARTS`; every joint in one."""
+        parts = {p: np.array([i for i, n in enumerate(self.joint_names) if any(s in n for s in stems)], int)
+                 for p, stems in BODY_PARTS.items()}
+        covered = np.sort(np.concatenate(list(parts.values())))
+        if not np.array_equal(covered, np.arange(self.num_joints)):
+            missing = sorted(set(range(self.num_joints)) - set(covered.tolist()))
+            raise ValueError(f"joints in no body part: {[self.joint_names[i] for i in missing]}")
+        return parts
 
     def pose_to_ctrl(self, joint_angles: np.ndarray) -> np.ndarray:
         """Normalized action in [-1, 1] (actuator order) that targets the given joint angles."""

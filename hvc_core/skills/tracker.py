@@ -132,7 +132,8 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 # --- evaluation ----------------------------------------------------------------------------
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts (spread
-    evenly over the env's start frames). For an env with seams (the switching controller),
+    evenly over the env's start frames), with E_qvel split into the shares of the body parts
+    (`energy_qvel_legs` …, summing to `energy_qvel`). For an env with seams (the switching controller),
     also `segments`: for each way into a segment ("start->b" or "a->b"), how many segments
     were entered that way and how many of them ended in a fall, i.e. where it falls."""
     starts = list(env.start_frames)
@@ -140,6 +141,8 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
         starts = [starts[(i * len(starts)) // episodes] for i in range(episodes)]
     fracs, rewards, lengths, energies, logs, headings = [], [], [], {}, [], []
     segments: dict[str, dict[str, int]] = {}
+    parts = env.humanoid.joint_parts()
+    qvel_parts = {p: [] for p in parts}  # each part's share of E_qvel (the shares sum to it)
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
         ep_r, n, budget = [], 0, env.episode_budget
@@ -151,7 +154,11 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
             res = env.step(a.numpy())
             n += 1
             ep_r.append(res.reward)
-            headings.append(heading_error(env.sim.data.qpos[3:7], env.reference_features(env.frame).root_quat))
+            ref = env.reference_features(env.frame)
+            headings.append(heading_error(env.sim.data.qpos[3:7], ref.root_quat))
+            dv = np.abs(env.sim.data.qvel[env.humanoid.joint_qvel] - ref.joints_vel)
+            for p, idx in parts.items():
+                qvel_parts[p].append(dv[idx].sum() / len(dv))
             for k, v in res.energies.items():
                 energies.setdefault(k, []).append(v)
             if record:
@@ -173,6 +180,7 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
     out = {"episodes": episodes, "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
            "episode_length": float(np.mean(lengths)),
            **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
+           **{f"energy_qvel_{p}": float(np.mean(v)) for p, v in qvel_parts.items()},
            "heading_error": float(np.mean(headings))}
     if segments:
         out["segments"] = dict(sorted(segments.items()))
