@@ -261,8 +261,10 @@ def test_dagger_labels_each_state_with_the_active_behaviours_expert(shipped_libr
         return learner.pretrain(o, a, steps=updates, batch_size=batch)
 
     cfg = DistillConfig(experts="test", iterations=2, steps_per_iteration=150, updates_per_iteration=400, batch_size=64)
-    history = dagger(learner.policy, label, env, cfg, fit, seed=0)
+    calls = []
+    history = dagger(learner.policy, label, env, cfg, fit, seed=0, on_iteration=lambda h: calls.append(len(h)))
     assert [h["driver"] for h in history] == ["experts", "student"]
+    assert calls == [1, 2]  # told after every iteration, with the history so far
     assert history[0]["states"] >= 150 and history[1]["states"] >= history[0]["states"] + 150
     o, a = seen[-1]  # the aggregate: every label is the constant of the state's behaviour
     active = np.array([values[env.behaviours[i]] for i in o[:, -len(env.behaviours):].argmax(1)])

@@ -54,11 +54,12 @@ class ExpertMixture:
             return self.experts[b](torch.as_tensor(obs[:-self.k], dtype=torch.float32)).numpy()
 
 
-def dagger(student: GaussianPolicy, label, env, cfg: DistillConfig, fit, seed: int = 0) -> list[dict]:
+def dagger(student: GaussianPolicy, label, env, cfg: DistillConfig, fit, seed: int = 0,
+           on_iteration=None) -> list[dict]:
     """Run `cfg.iterations` DAgger iterations; `label(obs)` gives the expert action and
     `fit(obs, act, updates, batch_size)` regresses the student. Returns per-iteration stats:
     who drove, states collected, the fraction of the episode budget the driver tracked, and
-    the regression loss."""
+    the regression loss; `on_iteration(history)` is called after each (progress, partial files)."""
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     obs_all, act_all, history = [], [], []
@@ -86,4 +87,6 @@ def dagger(student: GaussianPolicy, label, env, cfg: DistillConfig, fit, seed: i
                    cfg.updates_per_iteration, cfg.batch_size)
         history.append({"iteration": it, "driver": "experts" if experts_drive else "student",
                         "states": len(obs_all), "fraction_tracked": float(np.mean(fracs)), "loss": loss})
+        if on_iteration is not None:
+            on_iteration(history)
     return history

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -263,10 +264,16 @@ class SkillTrainer:
                 raise CheckpointError(f"{path}: expert observes {policy.norm.mean.numel()} numbers, the switching "
                                       f"env gives {env.observation_size - len(env.behaviours)} without its 1-of-k input")
             experts[b] = policy
-        history = dagger(self.learner.policy, ExpertMixture(experts, env.behaviours), env, cfg.distill,
-                         lambda o, a, n, b: self.learner.pretrain(o, a, steps=n, batch_size=b), seed=cfg.seed)
-        write_json_atomic(self.run_dir / "distill.json", history)
-        return history
+        def progress(history):  # distill.json grows as it goes, and says so
+            write_json_atomic(self.run_dir / "distill.json", history)
+            if self.progress:
+                h = history[-1]
+                print(f"distill: iteration {h['iteration'] + 1}/{cfg.distill.iterations} ({h['driver']} drove, "
+                      f"tracked {h['fraction_tracked']:.2f}, {h['states']} states)", file=sys.stderr, flush=True)
+
+        return dagger(self.learner.policy, ExpertMixture(experts, env.behaviours), env, cfg.distill,
+                      lambda o, a, n, b: self.learner.pretrain(o, a, steps=n, batch_size=b), seed=cfg.seed,
+                      on_iteration=progress)
 
     def checkpoint(self) -> Path:
         rs = self.system.replay.state()
