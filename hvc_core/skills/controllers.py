@@ -11,10 +11,10 @@ Both are tracking environments whose episode reference is built at reset:
   gait (paper §2.2: for every permitted transition a → b, the exit frame of a and entry
   frame of b whose poses match best, `transition_cut`; a cyclic segment runs about one gait
   cycle from its entry to its exit), placed so that its start root pose continues the
-  previous segment's end (position and heading), and a kinematic blend at the seam (8 frames, longer where the root speed changes by more than
-  6 m/s² allows) carries root velocity, height, orientation and joint angles across
-  (`blend_seam`); velocities and posed features are then derived from the
-  blended episode as for a clip. Switches happen at segment ends. A 1-of-k input
+  previous segment's end (position and heading), and a kinematic blend at the seam (8
+  frames, longer where the root speed changes by more than 6 m/s² allows) carries root
+  velocity, height, orientation and joint angles across (`blend_seam`); velocities and
+  posed features are then derived from the blended episode as for a clip. Switches happen at segment ends. A 1-of-k input
   names the current behaviour. Episodes start at a random frame of a random behaviour.
 """
 from __future__ import annotations
@@ -30,6 +30,7 @@ from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
 
 STEER_RANGE = 1.5
 DEFAULT_TRANSITIONS = Path(__file__).resolve().parent.parent / "data" / "transitions.json"
+CUT_WINDOW = 0.3  # share of a non-cyclic clip's frames within which it is entered / left
 
 
 def _yaw_rotation(yaw: np.ndarray) -> Rotation:
@@ -108,7 +109,7 @@ def load_transitions(path: str | Path) -> dict:
             raise ValueError(f"{path}: field 'transitions.{a}' names behaviours outside {names}")
         if not row or min(row.values()) < 0 or sum(row.values()) <= 0:
             raise ValueError(f"{path}: field 'transitions.{a}' must have non-negative weights with a positive sum")
-    w = g.get("cut_window", 0.3)
+    w = g.get("cut_window", CUT_WINDOW)
     if not isinstance(w, (int, float)) or not 0.0 < w <= 0.5:
         raise ValueError(f"{path}: field 'cut_window' must be a number in (0, 0.5], got {w!r}")
     return g
@@ -121,7 +122,7 @@ def gait_pose(clip, frames) -> np.ndarray:
     return np.concatenate([clip.qpos[frames, 7:], 0.1 * clip.qvel[frames, 6:]], axis=-1)
 
 
-def transition_cut(a, b, same: bool = False, window: float = 0.3) -> tuple[int, int, float]:
+def transition_cut(a, b, same: bool = False, window: float = CUT_WINDOW) -> tuple[int, int, float]:
     """(exit frame of clip a, entry frame of clip b, pose distance) of the best-matching pair.
     A cyclic clip may be left or entered at any frame of its cycle; a non-cyclic one is left
     within its last `window` and entered within its first `window` (of its frames), so each
@@ -159,7 +160,7 @@ class SwitchingEnv(TrackingEnv):
             c = clips[cid]
             c = c if abs(c.frame_rate - rate) < 1e-9 else c.resampled(rate, self.poser)
             self.segments[b] = c
-        window = float(graph.get("cut_window", 0.3))
+        window = float(graph.get("cut_window", CUT_WINDOW))
         self.cuts = {(a, b): transition_cut(self.segments[a], self.segments[b], a == b, window)
                      for a, row in graph["transitions"].items() for b, w in row.items() if w > 0}
         self.start_frames = np.arange(self.num_start_frames)
