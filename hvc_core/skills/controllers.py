@@ -14,8 +14,9 @@ Both are tracking environments whose episode reference is built at reset:
   previous segment's end (position and heading), and a kinematic blend at the seam (8
   frames, longer where the root speed changes by more than 6 m/s² allows) carries root
   velocity, height, orientation and joint angles across (`blend_seam`); velocities and
-  posed features are then derived from the blended episode as for a clip. Switches happen at segment ends. A 1-of-k input
-  names the current behaviour. Episodes start at a random frame of a random behaviour.
+  posed features are then derived from the blended episode as for a clip. Switches happen
+  at segment ends. A 1-of-k input names the current behaviour. Episodes start at a random
+  frame of a random behaviour.
 """
 from __future__ import annotations
 
