@@ -128,6 +128,9 @@ def cmd_bench_env(args) -> int:
 
 
 # --- low-level skills --------------------------------------------------------------------
+INIT_FROM_CRITIC_WARMUP = 5000  # learner updates of critic-only training after --init-from
+
+
 def cmd_train_ll(args) -> int:
     import dataclasses
 
@@ -138,11 +141,17 @@ def cmd_train_ll(args) -> int:
         raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
     if args.controller == "clip" and not args.clip:
         raise CliError("--clip is required for --controller clip")
+    if args.init_from and (args.resume or args.experts):
+        raise CliError("--init-from starts a new run from a policy; it goes with neither --resume nor --experts")
     cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.clip_library or "",
                       transitions=args.transitions or "", steps=args.steps, seed=args.seed)
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
     if args.eta is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
+    if args.init_from:
+        cfg = dataclasses.replace(cfg, init_from=args.init_from)
+        if args.critic_warmup is None:  # a fresh critic must learn the policy's values before the actor moves
+            args.critic_warmup = INIT_FROM_CRITIC_WARMUP
     if args.critic_warmup is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, critic_warmup=args.critic_warmup))
     if args.experts:
@@ -350,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")
     tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
     tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    tll.add_argument("--init-from", help="start a new run from this policy checkpoint (e.g. a shipped skill) "
+                                         "instead of pre-training; counters carry on, the critic starts afresh "
+                                         f"(--critic-warmup defaults to {INIT_FROM_CRITIC_WARMUP} then)")
     tll.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")

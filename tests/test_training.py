@@ -1,5 +1,6 @@
 """The actor–learner system: serial and through a real local Ray, checkpoints, resume,
 faults."""
+import dataclasses
 import json
 import os
 import signal
@@ -224,3 +225,70 @@ def test_train_ll_distill_flags_are_checked(tmp_path, capsys):
     assert main(["train-ll", "--clip", "09_04", "--run", run, "--experts", "zoo"]) == 2
     assert "only the switching controller" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # refused before anything is written
+
+
+def test_learner_critic_warmup_counts_from_where_the_steps_carry_on():
+    from hvc_core.skills.learner import TrackingLearner
+    rng = np.random.default_rng(1)
+    B, T, O, A = 4, 3, 6, 2
+    batch = {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
+             "action": rng.uniform(-1, 1, (B, T, A)).astype(np.float32),
+             "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
+             "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
+             "log_mu": np.zeros((B, T), np.float32)}
+    cfg = LearnerConfig(hidden=(16,), unroll=T, critic_warmup=3, target_period=500)
+    trained = TrackingLearner(O, A, cfg, seed=0)
+    lr = TrackingLearner(O, A, cfg, seed=5)
+    lr.start_from_policy(trained.policy.state_dict())
+    assert torch.equal(lr.target_policy.target.state_dict()["net.0.weight"], trained.policy.state_dict()["net.0.weight"])
+    lr.set_steps(1000)  # past the config's warm-up, yet the fresh critic still gets its 3 updates
+    w0 = lr.policy.state_dict()["net.0.weight"].clone()
+    q0 = lr.q.state_dict()["net.0.weight"].clone()
+    for _ in range(3):
+        assert lr.update(batch)["actor_loss"] == 0.0
+    assert torch.equal(lr.policy.state_dict()["net.0.weight"], w0)
+    assert not torch.equal(lr.q.state_dict()["net.0.weight"], q0)
+    lr.update(batch)
+    assert not torch.equal(lr.policy.state_dict()["net.0.weight"], w0)
+    assert lr.steps == 1004 and lr.state()["actor_from"] == 1003
+
+
+def test_init_from_a_shipped_style_policy_carries_its_counters_on(tmp_path):
+    from hvc_core.skills.zoo import export_skill
+    tr = SkillTrainer(_cfg(steps=300), tmp_path / "src", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    skill = export_skill(tmp_path / "src", "run", out_dir=tmp_path)  # policy only: no critic, no replay
+    src = load_checkpoint(skill)
+    with pytest.raises(CheckpointError) as e:  # another clip's policy is refused before anything is written
+        SkillTrainer(SkillConfig(clip="16_49", **{**SMALL, "init_from": str(skill)}), tmp_path / "other",
+                     serial=True, progress=False)
+    assert "['clip']" in str(e.value) and str(skill) in str(e.value)
+    assert not (tmp_path / "other").exists()
+    warm = dataclasses.replace(SMALL["learner"], critic_warmup=10**6)  # the actor waits all run long
+    tr = SkillTrainer(_cfg(steps=600, init_from=str(skill), learner=warm), tmp_path / "run", serial=True,
+                      progress=False)
+    assert tr.pretrain_nll is None
+    assert tr.counters["env_steps"] == src["counters"]["env_steps"]
+    assert tr.counters["wall_seconds"] == pytest.approx(src["counters"]["wall_seconds"])
+    assert tr.system.learner_transitions == src["learner_steps"]
+    w = src["learner"]["policy"]["net.0.weight"]
+    assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"], w)
+    q0 = tr.learner.q.state_dict()["net.0.weight"].clone()
+    res = tr.train()
+    tr.close()
+    assert res["env_steps"] >= 600 and res["learner_steps"] > src["learner_steps"]
+    assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"], w)  # critic-only updates
+    assert not torch.equal(tr.learner.q.state_dict()["net.0.weight"], q0)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["init_from"] == str(skill)
+
+
+def test_train_ll_init_from_is_a_new_run(tmp_path, capsys):
+    from hvc_core.cli import main
+    assert main(["train-ll", "--clip", "09_04", "--run", str(tmp_path / "r"), "--resume",
+                 "--init-from", "hvc_core/data/skills/run.pt"]) == 2
+    assert "neither --resume nor --experts" in capsys.readouterr().err
+    assert main(["train-ll", "--clip", "09_04", "--run", str(tmp_path / "r"),
+                 "--init-from", str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt: checkpoint not found" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -54,6 +54,7 @@ class TrackingLearner:
         self.opt_actor = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_actor)
         self.opt_critic = torch.optim.Adam(self.q.parameters(), lr=cfg.lr_critic)
         self.steps = 0  # learner updates
+        self.actor_from = cfg.critic_warmup  # the actor moves from this learner update on
 
     # --- supervised pre-training ----------------------------------------------------------
     def pretrain(self, ref_obs: np.ndarray, ref_next_action: np.ndarray, steps: int | None = None,
@@ -104,7 +105,7 @@ class TrackingLearner:
 
         info = {"critic_loss": critic_loss.item(), "q_mean": q.mean().item(),
                 "target_mean": target.mean().item(), "trace_mean": c.mean().item(), "actor_loss": 0.0, "kl": 0.0}
-        if self.steps >= cfg.critic_warmup:
+        if self.steps >= self.actor_from:
             mean = self.policy(obs_t)
             flat_mask = mask.T.reshape(-1)
             valid = flat_mask > 0
@@ -122,12 +123,25 @@ class TrackingLearner:
         self.target_q.step()
         return info
 
+    # --- continuing from a policy alone -------------------------------------------------
+    def start_from_policy(self, policy_state: dict) -> None:
+        """Actor and target actor from a trained policy; the critic stays fresh."""
+        self.policy.load_state_dict(policy_state)
+        self.target_policy.target.load_state_dict(self.policy.state_dict())
+        self.q.norm.load_state_dict(self.policy.norm.state_dict())
+        self.target_q.target.load_state_dict(self.q.state_dict())
+
+    def set_steps(self, steps: int) -> None:
+        """Carry a learner-step count on (the x-axis); the critic warm-up starts here."""
+        self.steps = self.target_policy.steps = self.target_q.steps = int(steps)
+        self.actor_from = self.steps + self.cfg.critic_warmup
+
     # --- state ------------------------------------------------------------------------------
     def state(self) -> dict:
         return {"policy": self.policy.state_dict(), "q": self.q.state_dict(),
                 "target_policy": self.target_policy.target.state_dict(), "target_q": self.target_q.target.state_dict(),
                 "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
-                "steps": self.steps, "target_steps": self.target_q.steps}
+                "steps": self.steps, "target_steps": self.target_q.steps, "actor_from": self.actor_from}
 
     def load_state(self, st: dict) -> None:
         self.policy.load_state_dict(st["policy"])
@@ -138,3 +152,4 @@ class TrackingLearner:
         self.opt_critic.load_state_dict(st["opt_critic"])
         self.steps = int(st["steps"])
         self.target_policy.steps = self.target_q.steps = int(st["target_steps"])
+        self.actor_from = int(st.get("actor_from", self.cfg.critic_warmup))

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from hvc_core.io import write_json_atomic
-from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint,
+                                     save_checkpoint)
 from hvc_core.runs.metrics import MetricsWriter
 from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
@@ -28,6 +29,9 @@ from hvc_core.training.system import ActorLearnerSystem, SystemConfig
 CONTROLLERS = ("clip", "steerable", "switching")
 # Keys that may differ on --resume: budget and resources, not the experiment.
 RESUMABLE_CHANGES = {"steps", "system.actors", "eval_every", "checkpoint_every", "log_every", "eval_episodes"}
+# Keys that must agree with an --init-from source: the task and the network shapes.
+INIT_FROM_MUST_MATCH = ("controller", "clip", "library", "transitions", "held_out_every", "tracking.",
+                        "learner.hidden", "learner.sigma")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +52,9 @@ class SkillConfig:
     system: SystemConfig = SystemConfig()
     tracking: TrackingConfig = TrackingConfig()
     distill: DistillConfig = DistillConfig()  # switching controller: expert initialisation
+    # A policy checkpoint (shipped skill or run) whose actor starts this run in place of
+    # pre-training/distillation; its env steps, episodes, wall time and learner steps carry on.
+    init_from: str = ""
 
 
 def config_to_dict(cfg) -> dict:
@@ -214,6 +221,7 @@ class SkillTrainer:
             if diffs:
                 raise CheckpointError(f"{existing[0]}: config differs from the checkpoint's in {diffs}; "
                                       "resume with the same config")
+        init_source = self._init_source(cfg.init_from) if cfg.init_from and existing is None else None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_dir / "config.json", {"kind": "skill", **self.cfg_dict})
         torch.set_num_threads(1)
@@ -233,6 +241,8 @@ class SkillTrainer:
             self.learner.load_state(data["learner"])
             self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
             replay_state = data.get("replay")
+        elif init_source is not None:
+            self._start_from_policy(*init_source)
         else:
             p_obs, p_act = self.eval_env.perturbed_dataset(cfg.learner.pretrain_episodes, cfg.learner.sigma, cfg.seed)
             self.pretrain_nll = self.learner.pretrain(np.concatenate([ref_obs, p_obs]), np.concatenate([ref_act, p_act]))
@@ -252,6 +262,30 @@ class SkillTrainer:
         self.system.env_steps = self.counters["env_steps"]
         self.metrics = MetricsWriter(self.run_dir)
         self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+
+    def _init_source(self, path: str) -> tuple[str, dict]:
+        """The --init-from checkpoint, checked to be a policy for this run's task and network."""
+        data = load_checkpoint(resolve_checkpoint(path))
+        src = config_to_dict(config_from_dict(data["config"]))
+        diffs = [k for k in config_differences(src, self.cfg_dict)
+                 if any(k == m or (m.endswith(".") and k.startswith(m)) for m in INIT_FROM_MUST_MATCH)]
+        if diffs:
+            raise CheckpointError(f"{path}: --init-from source differs from this run in {diffs}; "
+                                  "it must be a policy for the same task and network")
+        return path, data
+
+    def _start_from_policy(self, path: str, data: dict) -> None:
+        """Continue a skill from its policy alone (e.g. a shipped one: no critic, no replay).
+        The critic starts afresh, so `learner.critic_warmup` counts from here."""
+        try:
+            self.learner.start_from_policy(data["learner"]["policy"])
+        except (RuntimeError, KeyError) as e:
+            raise CheckpointError(f"{path}: policy weights do not fit this run ({str(e)[:160]})") from None
+        self.learner.set_steps(int(data.get("learner_steps", 0)) // (self.cfg.learner.batch_size * self.cfg.learner.unroll))
+        steps = int(data["counters"].get("env_steps", 0))
+        self.counters.update(env_steps=steps, episodes=int(data["counters"].get("episodes", 0)), last_eval=steps,
+                             last_ckpt=steps, last_log=steps,
+                             wall_seconds=float(data["counters"].get("wall_seconds", 0.0)))
 
     def _distill_from_experts(self) -> list[dict]:
         """DAgger from the single-clip skills of the switching controller's behaviours."""
