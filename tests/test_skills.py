@@ -235,6 +235,22 @@ def test_zoo_report_gives_steps_to_tracked(skill_runs):
     assert table[0].count("|") == table[2].count("|")  # every column filled
 
 
+def test_zoo_report_of_a_continued_run(tmp_path):
+    from analyses.zoo import markdown_table, skill_summary
+    run = tmp_path / "zoo-run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"controller": "clip", "clip": "09_04", "init_from": "x/run.pt"}))
+    rows = [{"env_steps": 1000, "fraction_tracked": 0.95, "mean_reward": 0.4},
+            {"env_steps": 2000, "fraction_tracked": 1.0, "mean_reward": 0.5}]
+    (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    s = skill_summary(run)
+    assert s["reached_before"] and s["steps_to_tracked"] is None and s["mean_reward"] == 0.5
+    assert "| zoo-run (from run.pt) | clip | 09_04 |" in markdown_table([run]) and "in its source run" in markdown_table([run])
+    rows[0]["fraction_tracked"] = 0.5  # not yet tracked when it was continued: reached in this run
+    (run / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert skill_summary(run)["steps_to_tracked"] == 2000
+
+
 class _ConstantExpert(torch.nn.Module):
     def __init__(self, value: float, action_size: int):
         super().__init__()

@@ -281,6 +281,8 @@ def test_init_from_a_shipped_style_policy_carries_its_counters_on(tmp_path):
     assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"], w)  # critic-only updates
     assert not torch.equal(tr.learner.q.state_dict()["net.0.weight"], q0)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["init_from"] == str(skill)
+    evals = [json.loads(x) for x in (tmp_path / "run" / "eval.jsonl").read_text().splitlines()]
+    assert evals[0]["env_steps"] == src["counters"]["env_steps"]  # the curve starts with the source's score
 
 
 def test_train_ll_init_from_is_a_new_run(tmp_path, capsys):

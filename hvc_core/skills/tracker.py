@@ -233,6 +233,7 @@ class SkillTrainer:
         self.counters = {"env_steps": 0, "episodes": 0, "last_eval": 0, "last_ckpt": 0, "last_log": 0,
                          "wall_seconds": 0.0}
         self.pretrain_nll = None
+        self.continuing_from_policy = init_source is not None
         self.distill_history: list[dict] = []
         self.stop_requested = False
         replay_state = None
@@ -359,6 +360,8 @@ class SkillTrainer:
         t_start = time.perf_counter() - c["wall_seconds"]
         if self.pretrain_nll is not None:
             self.metrics.write({"learner_steps": 0, "pretrain_nll": self.pretrain_nll})
+        if self.continuing_from_policy:  # the curve starts with what the source policy scores
+            self.evaluate()
         for row in self.distill_history:
             self.metrics.write({"learner_steps": 0, "distill_iteration": row["iteration"],
                                 "distill_fraction_tracked": row["fraction_tracked"], "distill_loss": row["loss"]})
