@@ -294,3 +294,16 @@ def test_train_ll_init_from_is_a_new_run(tmp_path, capsys):
                  "--init-from", str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt: checkpoint not found" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("warmup, per_traj", [(10**6, 2.0), (0, 0.5)])
+def test_learner_updates_per_trajectory_while_the_critic_warms_up(tmp_path, warmup, per_traj):
+    cfg = _cfg(steps=400, learner=dataclasses.replace(SMALL["learner"], critic_warmup=warmup),
+               system=dataclasses.replace(SMALL["system"], updates_per_trajectory=0.5,
+                                          warmup_updates_per_trajectory=2.0, trajectories_per_call=4))
+    tr = SkillTrainer(cfg, tmp_path / "run", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    added = tr.system.replay.added
+    # the first call's 4 trajectories leave replay below min_replay = 8: no updates owed for them
+    assert tr.learner.steps == int(per_traj * (added - 4))

@@ -123,6 +123,11 @@ class TrackingLearner:
         self.target_q.step()
         return info
 
+    @property
+    def warming_up(self) -> bool:
+        """True while only the critic learns (the first `critic_warmup` updates of a run)."""
+        return self.steps < self.actor_from
+
     # --- continuing from a policy alone -------------------------------------------------
     def start_from_policy(self, policy_state: dict) -> None:
         """Actor and target actor from a trained policy; the critic stays fresh."""

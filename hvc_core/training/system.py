@@ -25,6 +25,9 @@ class SystemConfig:
     replay_capacity: int = 4000  # trajectories
     min_replay: int = 64  # trajectories before the learner starts
     updates_per_trajectory: float = 0.5
+    # While the learner's critic warms up (the actor, fixed, waits for it), its data are all
+    # from one policy, so the critic may fit them harder at little cost (critic-only updates).
+    warmup_updates_per_trajectory: float = 2.0
     pull_every: int = 10  # trajectories an actor writes between parameter pulls
     publish_every: int = 10  # learner updates between publishing parameters
     trajectories_per_call: int = 4  # trajectories an actor writes per collect call
@@ -135,7 +138,9 @@ class ActorLearnerSystem:
             steps += r["env_steps"]
             secs += r["seconds"]
             pulls = max(pulls, r["pulls"])
-            self.updates_owed += self.cfg.updates_per_trajectory * len(r["trajectories"])
+            rate = (self.cfg.warmup_updates_per_trajectory if getattr(self.learner, "warming_up", False)
+                    else self.cfg.updates_per_trajectory)
+            self.updates_owed += rate * len(r["trajectories"])
         self.env_steps += steps
         self.actor_seconds += secs
         losses = []
