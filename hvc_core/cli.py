@@ -148,6 +148,10 @@ def cmd_train_ll(args) -> int:
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
     if args.eta is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
+    if args.lr_actor is not None:
+        if not args.lr_actor > 0:
+            raise CliError(f"--lr-actor must be positive, got {args.lr_actor}")
+        cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, lr_actor=args.lr_actor))
     if args.init_from:
         cfg = dataclasses.replace(cfg, init_from=args.init_from)
         if args.critic_warmup is None:  # a fresh critic must learn the policy's values before the actor moves
@@ -366,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")
     tll.add_argument("--eta", type=float, help="KL weight η of eq. 3 (default: the config's)")
+    tll.add_argument("--lr-actor", type=float, help="actor learning rate (default: the config's, 1e-4)")
     tll.add_argument("--critic-warmup", type=int, help="learner updates that train only the critic before the "
                                                         "actor moves (for a pre-trained or distilled actor)")
     tll.add_argument("--experts", help="switching: initialise by DAgger from these single-clip skills "

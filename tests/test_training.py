@@ -251,14 +251,18 @@ def test_learner_critic_warmup_counts_from_where_the_steps_carry_on():
     lr.update(batch)
     assert not torch.equal(lr.policy.state_dict()["net.0.weight"], w0)
     assert lr.steps == 1004 and lr.state()["actor_from"] == 1003
+    assert not torch.equal(lr.q.state_dict()["net.0.weight"], trained.q.state_dict()["net.0.weight"])  # fresh
+    with_q = TrackingLearner(O, A, cfg, seed=6)
+    with_q.start_from_policy(trained.policy.state_dict(), trained.q.state_dict())
+    assert torch.equal(with_q.target_q.target.state_dict()["net.0.weight"], trained.q.state_dict()["net.0.weight"])
 
 
-def test_init_from_a_shipped_style_policy_carries_its_counters_on(tmp_path):
+def test_init_from_a_zoo_skill_carries_its_counters_on(tmp_path):
     from hvc_core.skills.zoo import export_skill
     tr = SkillTrainer(_cfg(steps=300), tmp_path / "src", serial=True, progress=False)
     tr.train()
     tr.close()
-    skill = export_skill(tmp_path / "src", "run", out_dir=tmp_path)  # policy only: no critic, no replay
+    skill = export_skill(tmp_path / "src", "run", out_dir=tmp_path)  # policy and critic: no replay, no optimizers
     src = load_checkpoint(skill)
     with pytest.raises(CheckpointError) as e:  # another clip's policy is refused before anything is written
         SkillTrainer(SkillConfig(clip="16_49", **{**SMALL, "init_from": str(skill)}), tmp_path / "other",
@@ -275,6 +279,7 @@ def test_init_from_a_shipped_style_policy_carries_its_counters_on(tmp_path):
     w = src["learner"]["policy"]["net.0.weight"]
     assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"], w)
     q0 = tr.learner.q.state_dict()["net.0.weight"].clone()
+    assert torch.equal(q0, src["learner"]["q"]["net.0.weight"])  # the zoo file carries the critic on too
     res = tr.train()
     tr.close()
     assert res["env_steps"] >= 600 and res["learner_steps"] > src["learner_steps"]

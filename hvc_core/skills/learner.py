@@ -129,11 +129,15 @@ class TrackingLearner:
         return self.steps < self.actor_from
 
     # --- continuing from a policy alone -------------------------------------------------
-    def start_from_policy(self, policy_state: dict) -> None:
-        """Actor and target actor from a trained policy; the critic stays fresh."""
+    def start_from_policy(self, policy_state: dict, q_state: dict | None = None) -> None:
+        """Actor and target actor from a trained policy; the critic from its trained critic
+        when there is one, else fresh (on the policy's observation normalisation)."""
         self.policy.load_state_dict(policy_state)
         self.target_policy.target.load_state_dict(self.policy.state_dict())
-        self.q.norm.load_state_dict(self.policy.norm.state_dict())
+        if q_state is not None:
+            self.q.load_state_dict(q_state)
+        else:
+            self.q.norm.load_state_dict(self.policy.norm.state_dict())
         self.target_q.target.load_state_dict(self.q.state_dict())
 
     def set_steps(self, steps: int) -> None:

@@ -276,10 +276,10 @@ class SkillTrainer:
         return path, data
 
     def _start_from_policy(self, path: str, data: dict) -> None:
-        """Continue a skill from its policy alone (e.g. a shipped one: no critic, no replay).
-        The critic starts afresh, so `learner.critic_warmup` counts from here."""
+        """Continue a skill from its policy (and its critic where the source has one, as a
+        zoo export does; no replay, no optimizer state); `learner.critic_warmup` counts from here."""
         try:
-            self.learner.start_from_policy(data["learner"]["policy"])
+            self.learner.start_from_policy(data["learner"]["policy"], data["learner"].get("q"))
         except (RuntimeError, KeyError) as e:
             raise CheckpointError(f"{path}: policy weights do not fit this run ({str(e)[:160]})") from None
         self.learner.set_steps(int(data.get("learner_steps", 0)) // (self.cfg.learner.batch_size * self.cfg.learner.unroll))

@@ -20,12 +20,14 @@ def zoo_entries() -> list[tuple[str, Path]]:
 
 
 def export_skill(run_or_checkpoint: str | Path, name: str, out_dir: Path = ZOO_DIR) -> Path:
-    """Write the policy of a run's latest checkpoint (no replay, no optimizers) to the zoo."""
+    """Write the policy of a run's latest checkpoint to the zoo, with its critic so that
+    `train-ll --init-from` can continue the skill without learning a critic afresh (no
+    replay, no optimizer state: they are most of a checkpoint's size)."""
     src = resolve_checkpoint(run_or_checkpoint)
     data = load_checkpoint(src)
     small = {"format": FORMAT, "config_json": data["config_json"], "obs_size": data["obs_size"],
              "action_size": data["action_size"], "learner_steps": data["learner_steps"],
-             "counters": data["counters"], "learner": {"policy": data["learner"]["policy"]},
+             "counters": data["counters"], "learner": {"policy": data["learner"]["policy"], "q": data["learner"]["q"]},
              "source_run": str(Path(run_or_checkpoint).name)}
     path = Path(out_dir) / f"{name}.pt"
     with atomic_path(path) as tmp:
