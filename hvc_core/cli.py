@@ -141,8 +141,8 @@ def cmd_train_ll(args) -> int:
         raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
     if args.controller == "clip" and not args.clip:
         raise CliError("--clip is required for --controller clip")
-    if args.init_from and (args.resume or args.experts):
-        raise CliError("--init-from starts a new run from a policy; it goes with neither --resume nor --experts")
+    if args.init_from and args.experts:
+        raise CliError("--init-from starts from a trained policy; it does not go with --experts")
     cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.clip_library or "",
                       transitions=args.transitions or "", steps=args.steps, seed=args.seed)
     cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
@@ -364,7 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
     tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     tll.add_argument("--init-from", help="start a new run from this policy checkpoint (e.g. a shipped skill) "
-                                         "instead of pre-training; counters carry on, the critic starts afresh "
+                                         "instead of pre-training (with --resume: the same flags as that run's start); counters carry on, "
+                                         "its critic too where the file has one, else a fresh one "
                                          f"(--critic-warmup defaults to {INIT_FROM_CRITIC_WARMUP} then)")
     tll.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")

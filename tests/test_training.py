@@ -288,13 +288,20 @@ def test_init_from_a_zoo_skill_carries_its_counters_on(tmp_path):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["init_from"] == str(skill)
     evals = [json.loads(x) for x in (tmp_path / "run" / "eval.jsonl").read_text().splitlines()]
     assert evals[0]["env_steps"] == src["counters"]["env_steps"]  # the curve starts with the source's score
+    # resumed with the same config, it continues from its own checkpoint, not from the source
+    last = load_checkpoint(list_checkpoints(tmp_path / "run")[-1])
+    tr = SkillTrainer(_cfg(steps=900, init_from=str(skill), learner=warm), tmp_path / "run", resume=True,
+                      serial=True, progress=False)
+    assert tr.counters["env_steps"] == last["counters"]["env_steps"] > src["counters"]["env_steps"]
+    assert torch.equal(tr.learner.q.state_dict()["net.0.weight"], last["learner"]["q"]["net.0.weight"])
+    tr.close()
 
 
-def test_train_ll_init_from_is_a_new_run(tmp_path, capsys):
+def test_train_ll_init_from_flags_are_checked(tmp_path, capsys):
     from hvc_core.cli import main
-    assert main(["train-ll", "--clip", "09_04", "--run", str(tmp_path / "r"), "--resume",
-                 "--init-from", "hvc_core/data/skills/run.pt"]) == 2
-    assert "neither --resume nor --experts" in capsys.readouterr().err
+    assert main(["train-ll", "--controller", "switching", "--run", str(tmp_path / "r"), "--experts", "zoo",
+                 "--init-from", "hvc_core/data/skills/switching.pt"]) == 2
+    assert "does not go with --experts" in capsys.readouterr().err
     assert main(["train-ll", "--clip", "09_04", "--run", str(tmp_path / "r"),
                  "--init-from", str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt: checkpoint not found" in capsys.readouterr().err
