@@ -270,7 +270,6 @@ def cmd_zoo_report(args) -> int:
 
 def cmd_app(args) -> int:
     import os
-    import subprocess
     app = Path(__file__).resolve().parent.parent / "app" / "main.py"
     if not app.is_file():
         raise CliError(f"{app}: dashboard not found (run hvc from a checkout of the repository)")
@@ -282,7 +281,9 @@ def cmd_app(args) -> int:
            "--client.toolbarMode", "minimal",
            "--", "--runs", str(runs)]
     print(f"hvc dashboard on http://{args.address}:{args.port} (runs: {runs})", flush=True)
-    return subprocess.call(cmd, env=dict(os.environ, HVC_RUNS_DIR=str(runs)))
+    # This process becomes the server, so a signal to `hvc app` (Ctrl-C, SIGTERM) stops it and
+    # leaves no orphaned server behind.
+    os.execve(sys.executable, cmd, dict(os.environ, HVC_RUNS_DIR=str(runs)))
 
 
 def cmd_demo(args) -> int:

@@ -123,3 +123,6 @@ def test_pages_in_headless_chromium(runs_dir):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+    # the server went with it: nothing listens on the port any more
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
