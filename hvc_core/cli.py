@@ -365,9 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
     tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     tll.add_argument("--init-from", help="start a new run from this policy checkpoint (e.g. a shipped skill) "
-                                         "instead of pre-training (with --resume: the same flags as that run's start); counters carry on, "
-                                         "its critic too where the file has one, else a fresh one "
-                                         f"(--critic-warmup defaults to {INIT_FROM_CRITIC_WARMUP} then)")
+                                         "instead of pre-training (with --resume: the same flags as at its "
+                                         "start); counters carry on, its critic too where the file has one, "
+                                         f"else a fresh one (--critic-warmup defaults to {INIT_FROM_CRITIC_WARMUP})")
     tll.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
     tll.add_argument("--transitions", help="transition-graph file (controller 'switching')")
     tll.add_argument("--eval-every", type=int, help="env steps between evaluations and checkpoints")

@@ -197,16 +197,21 @@ def test_sigterm_stops_with_a_final_checkpoint(tmp_path):
     assert data["learner_steps"] == res["learner_steps"]
 
 
+def _random_batch(seed: int, B: int, T: int, O: int, A: int) -> dict[str, np.ndarray]:
+    """A replay batch of B windows of T steps with random observations, actions and rewards."""
+    rng = np.random.default_rng(seed)
+    return {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (B, T, A)).astype(np.float32),
+            "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
+            "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
+            "log_mu": np.zeros((B, T), np.float32)}
+
+
 def test_learner_fits_q_on_a_fixed_batch():
     """A short run that must improve a measured number: the critic's TD error on replay."""
     from hvc_core.skills.learner import TrackingLearner
-    rng = np.random.default_rng(0)
     B, T, O, A = 16, 5, 12, 4
-    batch = {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
-             "action": rng.uniform(-1, 1, (B, T, A)).astype(np.float32),
-             "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
-             "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
-             "log_mu": np.zeros((B, T), np.float32)}
+    batch = _random_batch(0, B, T, O, A)
     lr = TrackingLearner(O, A, LearnerConfig(hidden=(64, 64), unroll=T, target_period=50), seed=0)
     first = lr.update(batch)["critic_loss"]
     for _ in range(300):
@@ -229,13 +234,8 @@ def test_train_ll_distill_flags_are_checked(tmp_path, capsys):
 
 def test_learner_critic_warmup_counts_from_where_the_steps_carry_on():
     from hvc_core.skills.learner import TrackingLearner
-    rng = np.random.default_rng(1)
     B, T, O, A = 4, 3, 6, 2
-    batch = {"obs": rng.normal(size=(B, T + 1, O)).astype(np.float32),
-             "action": rng.uniform(-1, 1, (B, T, A)).astype(np.float32),
-             "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
-             "discount": np.full((B, T), 0.9, np.float32), "mask": np.ones((B, T), np.float32),
-             "log_mu": np.zeros((B, T), np.float32)}
+    batch = _random_batch(1, B, T, O, A)
     cfg = LearnerConfig(hidden=(16,), unroll=T, critic_warmup=3, target_period=500)
     trained = TrackingLearner(O, A, cfg, seed=0)
     lr = TrackingLearner(O, A, cfg, seed=5)

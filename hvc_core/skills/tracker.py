@@ -221,7 +221,7 @@ class SkillTrainer:
             if diffs:
                 raise CheckpointError(f"{existing[0]}: config differs from the checkpoint's in {diffs}; "
                                       "resume with the same config")
-        init_source = self._init_source(cfg.init_from) if cfg.init_from and existing is None else None
+        init_source = self._init_source() if cfg.init_from and existing is None else None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_dir / "config.json", {"kind": "skill", **self.cfg_dict})
         torch.set_num_threads(1)
@@ -243,7 +243,7 @@ class SkillTrainer:
             self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
             replay_state = data.get("replay")
         elif init_source is not None:
-            self._start_from_policy(*init_source)
+            self._start_from_policy(init_source)
         else:
             p_obs, p_act = self.eval_env.perturbed_dataset(cfg.learner.pretrain_episodes, cfg.learner.sigma, cfg.seed)
             self.pretrain_nll = self.learner.pretrain(np.concatenate([ref_obs, p_obs]), np.concatenate([ref_act, p_act]))
@@ -264,8 +264,9 @@ class SkillTrainer:
         self.metrics = MetricsWriter(self.run_dir)
         self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
 
-    def _init_source(self, path: str) -> tuple[str, dict]:
+    def _init_source(self) -> dict:
         """The --init-from checkpoint, checked to be a policy for this run's task and network."""
+        path = self.cfg.init_from
         data = load_checkpoint(resolve_checkpoint(path))
         src = config_to_dict(config_from_dict(data["config"]))
         diffs = [k for k in config_differences(src, self.cfg_dict)
@@ -273,15 +274,15 @@ class SkillTrainer:
         if diffs:
             raise CheckpointError(f"{path}: --init-from source differs from this run in {diffs}; "
                                   "it must be a policy for the same task and network")
-        return path, data
+        return data
 
-    def _start_from_policy(self, path: str, data: dict) -> None:
+    def _start_from_policy(self, data: dict) -> None:
         """Continue a skill from its policy (and its critic where the source has one, as a
         zoo export does; no replay, no optimizer state); `learner.critic_warmup` counts from here."""
         try:
             self.learner.start_from_policy(data["learner"]["policy"], data["learner"].get("q"))
         except (RuntimeError, KeyError) as e:
-            raise CheckpointError(f"{path}: policy weights do not fit this run ({str(e)[:160]})") from None
+            raise CheckpointError(f"{self.cfg.init_from}: policy weights do not fit this run ({str(e)[:160]})") from None
         self.learner.set_steps(int(data.get("learner_steps", 0)) // (self.cfg.learner.batch_size * self.cfg.learner.unroll))
         steps = int(data["counters"].get("env_steps", 0))
         self.counters.update(env_steps=steps, episodes=int(data["counters"].get("episodes", 0)), last_eval=steps,

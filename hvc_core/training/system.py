@@ -138,7 +138,7 @@ class ActorLearnerSystem:
             steps += r["env_steps"]
             secs += r["seconds"]
             pulls = max(pulls, r["pulls"])
-            rate = (self.cfg.warmup_updates_per_trajectory if getattr(self.learner, "warming_up", False)
+            rate = (self.cfg.warmup_updates_per_trajectory if self.learner.warming_up
                     else self.cfg.updates_per_trajectory)
             self.updates_owed += rate * len(r["trajectories"])
         self.env_steps += steps
