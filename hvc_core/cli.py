@@ -251,6 +251,30 @@ def cmd_fragments_list(args) -> int:
     return 0
 
 
+def cmd_transitions_cut(args) -> int:
+    from hvc_core.io import write_json_atomic
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.controllers import DEFAULT_TRANSITIONS, load_transitions
+    from hvc_core.skills.cuts import graph_with_measured_cuts
+
+    def show(name, c):
+        if not args.json:
+            p = c["pose_matched"]
+            print(f"{name:24s} exit {c['exit']:3d} entry {c['entry']:3d}  survived {c['survived']}/{c['switches']}"
+                  f"   (pose-matched exit {p['exit']} entry {p['entry']}: {p['survived']}/{p['switches']})", flush=True)
+    try:
+        graph = load_transitions(args.transitions or DEFAULT_TRANSITIONS)
+        out = graph_with_measured_cuts(graph, args.experts, args.clip_library or "", on_cut=show)
+    except (CheckpointError, FileNotFoundError, ValueError, KeyError) as e:
+        raise CliError(str(e)) from None
+    write_json_atomic(args.out, out)
+    if args.json:
+        print(json.dumps(out["cuts"], indent=2))
+    else:
+        print(f"transition graph with measured cuts written to {args.out}")
+    return 0
+
+
 def cmd_zoo_export(args) -> int:
     from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.zoo import export_skill
@@ -403,6 +427,16 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("file")
     fl.add_argument("--json", action="store_true")
     fl.set_defaults(func=cmd_fragments_list)
+
+    trn = sub.add_parser("transitions", help="the switching controller's transition graph")
+    tsub = trn.add_subparsers(dest="transitions_command", required=True)
+    tcut = tsub.add_parser("cut", help="measure where the single-clip skills survive each switch; write the cuts")
+    tcut.add_argument("--experts", default="zoo", help="'zoo' or a folder of <behaviour>.pt (default zoo)")
+    tcut.add_argument("--transitions", help="transition-graph file to start from (default: the shipped one)")
+    tcut.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
+    tcut.add_argument("--out", required=True, help="transition-graph file to write (the input plus 'cuts')")
+    tcut.add_argument("--json", action="store_true")
+    tcut.set_defaults(func=cmd_transitions_cut)
 
     zoo = sub.add_parser("zoo", help="the shipped skill zoo")
     zsub = zoo.add_subparsers(dest="zoo_command", required=True)

@@ -110,3 +110,24 @@ def test_bench_env_json_keys():
         assert res[k] > 0, k
     assert res["same_states"] is True
     assert res["proprio_ratio_vs_raw"] == pytest.approx(res["hvc_ctl_steps_per_s"] / res["raw_ctl_steps_per_s"])
+
+
+def test_set_state_forgets_what_ran_before():
+    """After set_state, the proprioception and the next steps depend on the state alone: a
+    simulator that ran another episode first gives bit-identical results to a fresh one."""
+    model = floor_model()
+    fresh, used = HumanoidSim(model), HumanoidSim(model)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        used.step(rng.uniform(-1, 1, len(used.humanoid.actuators)))
+    qpos = fresh.data.qpos.copy()
+    qpos[2] += 0.05
+    qvel = rng.normal(0, 0.5, model.nv)
+    actions = rng.uniform(-1, 1, (5, len(fresh.humanoid.actuators)))
+    for sim in (fresh, used):
+        sim.set_state(qpos, qvel)
+    np.testing.assert_array_equal(fresh.proprioception(), used.proprioception())
+    for a in actions:
+        fresh.step(a)
+        used.step(a)
+    np.testing.assert_array_equal(fresh.data.qpos, used.data.qpos)

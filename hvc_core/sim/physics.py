@@ -45,11 +45,16 @@ class HumanoidSim:
 
     # --- state -----------------------------------------------------------------------------
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
-        """Set the walker's generalized state (root + joints) and recompute derived quantities."""
+        """Set the walker's generalized state (root + joints) and recompute derived quantities.
+        Controls and the solver's warm start are cleared too, so what follows (from the first
+        accelerometer reading on, which sees actuator forces) depends on the state alone, not
+        on what this simulator ran before: episodes are reproducible one by one."""
         d = self.data
         d.qpos[:] = qpos
         d.qvel[:] = 0.0 if qvel is None else qvel
         d.act[:] = 0.0
+        d.ctrl[:] = 0.0
+        d.qacc_warmstart[:] = 0.0
         d.time = 0.0
         mujoco.mj_forward(self.model, d)
 

@@ -9,7 +9,8 @@ Both are tracking environments whose episode reference is built at reset:
 - Switching: a Markov process over behaviours along a designed transition graph (a JSON
   file); each behaviour is a clip segment, cut to begin and end at similar points of the
   gait (paper §2.2: for every permitted transition a → b, the exit frame of a and entry
-  frame of b whose poses match best, `transition_cut`; a cyclic segment runs about one gait
+  frame of b whose poses match best, `transition_cut`, unless the graph file gives measured
+  cuts, where the skills survive the switch, `hvc_core.skills.cuts`; a cyclic segment runs about one gait
   cycle from its entry to its exit), placed so that its start root pose continues the
   previous segment's end (position and heading), and a kinematic blend at the seam (8
   frames, longer where the root speed changes by more than 6 m/s² allows) carries root
@@ -110,6 +111,12 @@ def load_transitions(path: str | Path) -> dict:
             raise ValueError(f"{path}: field 'transitions.{a}' names behaviours outside {names}")
         if not row or min(row.values()) < 0 or sum(row.values()) <= 0:
             raise ValueError(f"{path}: field 'transitions.{a}' must have non-negative weights with a positive sum")
+    for key, cut in g.get("cuts", {}).items():
+        a, _, b = key.partition("->")
+        if g["transitions"].get(a, {}).get(b, 0) <= 0:
+            raise ValueError(f"{path}: field 'cuts.{key}' names no permitted transition 'a->b' of 'transitions'")
+        if not all(isinstance(cut.get(k), int) and cut[k] >= 0 for k in ("exit", "entry")):
+            raise ValueError(f"{path}: field 'cuts.{key}' needs non-negative integer 'exit' and 'entry' frames")
     w = g.get("cut_window", CUT_WINDOW)
     if not isinstance(w, (int, float)) or not 0.0 < w <= 0.5:
         raise ValueError(f"{path}: field 'cut_window' must be a number in (0, 0.5], got {w!r}")
@@ -123,6 +130,15 @@ def gait_pose(clip, frames) -> np.ndarray:
     return np.concatenate([clip.qpos[frames, 7:], 0.1 * clip.qvel[frames, 6:]], axis=-1)
 
 
+def cut_frames(clip, exit_: bool, window: float = CUT_WINDOW) -> np.ndarray:
+    """Candidate exit (or entry) frames of a clip: any frame of a cycle; else its last (first)
+    `window` share of frames."""
+    if clip.cyclic:
+        return np.arange(clip.num_frames)
+    w = max(1, int(round(window * (clip.num_frames - 1))))
+    return np.arange(clip.num_frames - 1 - w, clip.num_frames) if exit_ else np.arange(0, w + 1)
+
+
 def transition_cut(a, b, same: bool = False, window: float = CUT_WINDOW) -> tuple[int, int, float]:
     """(exit frame of clip a, entry frame of clip b, pose distance) of the best-matching pair.
     A cyclic clip may be left or entered at any frame of its cycle; a non-cyclic one is left
@@ -131,12 +147,7 @@ def transition_cut(a, b, same: bool = False, window: float = CUT_WINDOW) -> tupl
     (0, 0). The distance is the mean absolute difference of `gait_pose`."""
     if same and a.cyclic:
         return 0, 0, 0.0
-    def frames(c, exit_):
-        if c.cyclic:
-            return np.arange(c.num_frames)
-        w = max(1, int(round(window * (c.num_frames - 1))))
-        return np.arange(c.num_frames - 1 - w, c.num_frames) if exit_ else np.arange(0, w + 1)
-    xs, es = frames(a, True), frames(b, False)
+    xs, es = cut_frames(a, True, window), cut_frames(b, False, window)
     d = np.abs(gait_pose(a, xs)[:, None, :] - gait_pose(b, es)[None, :, :]).mean(-1)
     i, j = np.unravel_index(int(np.argmin(d)), d.shape)
     return int(xs[i]), int(es[j]), float(d[i, j])
@@ -162,8 +173,21 @@ class SwitchingEnv(TrackingEnv):
             c = c if abs(c.frame_rate - rate) < 1e-9 else c.resampled(rate, self.poser)
             self.segments[b] = c
         window = float(graph.get("cut_window", CUT_WINDOW))
-        self.cuts = {(a, b): transition_cut(self.segments[a], self.segments[b], a == b, window)
-                     for a, row in graph["transitions"].items() for b, w in row.items() if w > 0}
+        measured = graph.get("cuts", {})
+        self.cuts = {}
+        for a, row in graph["transitions"].items():
+            for b, w in row.items():
+                if w <= 0:
+                    continue
+                m = measured.get(f"{a}->{b}")
+                if m is None:
+                    self.cuts[(a, b)] = transition_cut(self.segments[a], self.segments[b], a == b, window)
+                    continue
+                na, nb = self.segments[a].num_frames, self.segments[b].num_frames
+                if not (0 <= m["exit"] < na and 0 <= m["entry"] < nb):
+                    raise ValueError(f"transition graph: field 'cuts.{a}->{b}' (exit {m['exit']}, entry "
+                                     f"{m['entry']}) must lie within clips of {na} and {nb} frames")
+                self.cuts[(a, b)] = (int(m["exit"]), int(m["entry"]), float(m.get("pose_distance", 0.0)))
         self.start_frames = np.arange(self.num_start_frames)
         self.sequence: list[str] = []
         self.seams: list[tuple[int, str, str]] = []  # (episode step, from, to) of the last reset

@@ -1,0 +1,172 @@
+"""Measured transition cuts of the switching controller: where the skills survive a switch.
+
+`transition_cut` picks, for a transition a → b, the exit frame of a and the entry frame of b
+whose poses match best. Pose match is a proxy: what a switching controller needs is that the
+state a's skill leaves at its exit is one b's skill can carry on from. This module measures
+that directly with the single-clip skills themselves: for every candidate (exit, entry) pair
+(the same candidate frames as `transition_cut`), roll a's skill from its reference to the
+exit, hand the body to b's skill at the entry frame (its clip time), and count whether b's
+segment is completed without a fall. Pairs are screened on a few starts of a, the best ones
+confirmed on more, and the cut kept is the one b survives most often (ties: closest pose).
+The result goes into the transition-graph file (`cuts`), which the switching env then uses.
+
+Rollouts use the mean action (as in evaluation), so a trial is a deterministic function of
+where a starts; different starts give different states at the exit.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from hvc_core.sim.physics import HumanoidSim
+from hvc_core.skills.controllers import cut_frames, gait_pose, transition_cut
+
+
+@dataclasses.dataclass(frozen=True)
+class CutSearchConfig:
+    screen_starts: int = 2  # starts of a per candidate pair in the screening pass
+    confirm_top: int = 8  # best screened pairs rolled again on more starts
+    confirm_starts: int = 10
+    cycles_after: float = 1.5  # a cyclic b must run this many cycles after the switch
+
+
+def clip_time(clip, frame: int) -> float:
+    """The policy's time input at a frame (sawtooth phase for cyclic clips), as in the env."""
+    if clip.cyclic:
+        return (frame % clip.num_frames) / clip.num_frames
+    return frame / max(clip.num_frames - 1, 1)
+
+
+class SwitchTrial:
+    """Rolls skill a to an exit frame, then skill b from an entry frame, on one simulator."""
+
+    def __init__(self, sim: HumanoidSim, clip_a, clip_b, policy_a, policy_b):
+        self.sim, self.a, self.b = sim, clip_a, clip_b
+        self.pa, self.pb = policy_a, policy_b
+        self._obs = np.empty(sim.proprio_size + 1, np.float32)
+
+    def _act(self, policy, t: float) -> np.ndarray:
+        p = self.sim.proprio_size
+        self.sim.proprioception(self._obs[:p])
+        self._obs[p] = t
+        with torch.no_grad():
+            return np.clip(policy(torch.as_tensor(self._obs)).numpy(), -1.0, 1.0)
+
+    def steps_to_exit(self, start: int, exit_: int) -> int:
+        """Steps of a from `start` to `exit_` (a cyclic clip runs at least half a cycle)."""
+        n = self.a.num_frames
+        if self.a.cyclic:
+            s = (exit_ - start) % n
+            return s + n if s < n // 2 else s
+        return exit_ - start
+
+    def steps_after(self, entry: int, cycles_after: float) -> int:
+        return int(round(cycles_after * self.b.num_frames)) if self.b.cyclic else self.b.num_frames - 1 - entry
+
+    def __call__(self, start: int, exit_: int, entry: int, cycles_after: float) -> bool | None:
+        """True: b completed its segment; False: fell after the switch; None: a fell first."""
+        a = self.a
+        k = start % a.num_frames
+        self.sim.set_state(a.qpos[k], a.qvel[k])
+        for i in range(self.steps_to_exit(start, exit_)):
+            self.sim.step(self._act(self.pa, clip_time(a, start + i)))
+            if self.sim.fatal_contact():
+                return None
+        for i in range(self.steps_after(entry, cycles_after)):
+            self.sim.step(self._act(self.pb, clip_time(self.b, entry + i)))
+            if self.sim.fatal_contact():
+                return False
+        return True
+
+
+def start_frames(clip, exit_: int, count: int, window: float) -> list[int]:
+    """Starts of a that reach `exit_` the way a segment of a does: a cyclic clip from ½ to 1½
+    cycles before it; a non-cyclic one from frames within its entry window."""
+    n = clip.num_frames
+    if clip.cyclic:
+        offsets = np.linspace(n // 2, n + n // 2 - 1, count).round().astype(int)
+        return sorted({int((exit_ - o) % n) for o in offsets})
+    entries = [int(e) for e in cut_frames(clip, False, window) if e < exit_]
+    if not entries:
+        return []
+    idx = np.linspace(0, len(entries) - 1, min(count, len(entries))).round().astype(int)
+    return sorted({entries[i] for i in idx})
+
+
+def survival(trial: SwitchTrial, exit_: int, entry: int, starts: list[int], cycles_after: float) -> tuple[int, int]:
+    """(switches survived, switches made) over the given starts of a."""
+    results = [trial(s, exit_, entry, cycles_after) for s in starts]
+    made = [r for r in results if r is not None]
+    return int(sum(made)), len(made)
+
+
+def measure_cut(trial: SwitchTrial, window: float, cfg: CutSearchConfig = CutSearchConfig()) -> dict:
+    """The (exit, entry) pair of a → b that b's skill survives most often, with its measured
+    survival and that of the pose-matched cut of `transition_cut` for comparison."""
+    clip_a, clip_b = trial.a, trial.b
+    xs, es = cut_frames(clip_a, True, window), cut_frames(clip_b, False, window)
+    dist = np.abs(gait_pose(clip_a, xs)[:, None, :] - gait_pose(clip_b, es)[None, :, :]).mean(-1)
+    screened = []
+    for i, x in enumerate(xs):
+        starts = start_frames(clip_a, int(x), cfg.screen_starts, window)
+        for j, e in enumerate(es):
+            ok, made = survival(trial, int(x), int(e), starts, cfg.cycles_after)
+            if made:
+                screened.append((ok / made, -dist[i, j], int(x), int(e), float(dist[i, j])))
+    if not screened:
+        raise ValueError(f"{clip_a.id} -> {clip_b.id}: skill of {clip_a.id} falls before every exit frame")
+    screened.sort(reverse=True)
+
+    def confirm(x: int, e: int) -> tuple[int, int]:
+        return survival(trial, x, e, start_frames(clip_a, x, cfg.confirm_starts, window), cfg.cycles_after)
+
+    best = None
+    for _, _, x, e, d in screened[: cfg.confirm_top]:
+        ok, made = confirm(x, e)
+        key = (ok / max(made, 1), -d)
+        if best is None or key > best[0]:
+            best = (key, {"exit": x, "entry": e, "survived": ok, "switches": made, "pose_distance": round(d, 4)})
+    px, pe, pd = transition_cut(clip_a, clip_b, False, window)
+    ok, made = confirm(px, pe)
+    return {**best[1], "pose_matched": {"exit": px, "entry": pe, "survived": ok, "switches": made,
+                                        "pose_distance": round(pd, 4)}}
+
+
+def measure_cuts(graph: dict, clips: dict, experts: dict, sim: HumanoidSim, window: float,
+                 cfg: CutSearchConfig = CutSearchConfig(), on_cut=None) -> dict:
+    """Measured cuts for every permitted transition a → b of a graph ("a->b" → cut); a cyclic
+    clip continuing itself keeps its seamless loop and is not measured. `clips` maps a
+    behaviour to its clip (at the control rate), `experts` to its single-clip skill."""
+    cuts = {}
+    for a, row in graph["transitions"].items():
+        for b, w in row.items():
+            if w <= 0 or (a == b and clips[a].cyclic):
+                continue
+            trial = SwitchTrial(sim, clips[a], clips[b], experts[a], experts[b])
+            cuts[f"{a}->{b}"] = measure_cut(trial, window, cfg)
+            if on_cut is not None:
+                on_cut(f"{a}->{b}", cuts[f"{a}->{b}"])
+    return cuts
+
+
+def graph_with_measured_cuts(graph: dict, experts: str, library: str = "", cfg: CutSearchConfig = CutSearchConfig(),
+                             on_cut=None) -> dict:
+    """A copy of a transition graph with its `cuts` measured by the skills `experts` ("zoo" or
+    a folder of <behaviour>.pt); any cuts the graph had are ignored and replaced."""
+    from hvc_core.skills.controllers import CUT_WINDOW, SwitchingEnv
+    from hvc_core.skills.distill import expert_paths
+    from hvc_core.skills.tracker import _library, load_policy
+    from hvc_core.tracking.env import TrackingConfig
+
+    plain = {k: v for k, v in graph.items() if k not in ("cuts", "cuts_description")}
+    env = SwitchingEnv(_library(library), plain, TrackingConfig())
+    policies = {b: load_policy(p)[0] for b, p in expert_paths(experts, env.behaviours).items()}
+    window = float(graph.get("cut_window", CUT_WINDOW))
+    cuts = measure_cuts(plain, env.segments, policies, env.sim, window, cfg, on_cut)
+    return {**plain, "cuts_description": (
+        "Measured by `hvc transitions cut`: for each transition a -> b, the exit frame of a and entry frame of b "
+        "(among the cut_window candidates) at which b's single-clip skill, taking over from a's, most often "
+        f"completes its segment without a fall (experts: {experts}); 'survived' of 'switches' over starts of a; "
+        "'pose_matched' is the same measure for the best pose match."), "cuts": cuts}
