@@ -255,7 +255,7 @@ def cmd_transitions_cut(args) -> int:
     from hvc_core.io import write_json_atomic
     from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.controllers import DEFAULT_TRANSITIONS, load_transitions
-    from hvc_core.skills.cuts import graph_with_measured_cuts
+    from hvc_core.skills.cuts import CutSearchConfig, graph_with_measured_cuts
 
     def show(name, c):
         if not args.json:
@@ -264,7 +264,9 @@ def cmd_transitions_cut(args) -> int:
                   f"   (pose-matched exit {p['exit']} entry {p['entry']}: {p['survived']}/{p['switches']})", flush=True)
     try:
         graph = load_transitions(args.transitions or DEFAULT_TRANSITIONS)
-        out = graph_with_measured_cuts(graph, args.experts, args.clip_library or "", on_cut=show)
+        cfg = CutSearchConfig(screen_starts=args.screen_starts)
+        out = graph_with_measured_cuts(graph, args.experts, args.clip_library or "", cfg, on_cut=show,
+                                       chained=args.chained)
     except (CheckpointError, FileNotFoundError, ValueError, KeyError) as e:
         raise CliError(str(e)) from None
     write_json_atomic(args.out, out)
@@ -435,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     tcut.add_argument("--transitions", help="transition-graph file to start from (default: the shipped one)")
     tcut.add_argument("--library", dest="clip_library", help="clip library (default: the shipped one)")
     tcut.add_argument("--out", required=True, help="transition-graph file to write (the input plus 'cuts')")
+    tcut.add_argument("--chained", action="store_true",
+                      help="also enter each segment through the permitted switches into it, at the input's cuts")
+    tcut.add_argument("--screen-starts", type=int, default=2, help="starts per way in when screening a pair (default 2)")
     tcut.add_argument("--json", action="store_true")
     tcut.set_defaults(func=cmd_transitions_cut)
 

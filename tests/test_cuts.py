@@ -7,7 +7,7 @@ import pytest
 from hvc_core.cli import main
 from hvc_core.skills.controllers import (DEFAULT_TRANSITIONS, SwitchingEnv, gait_pose, load_transitions,
                                          transition_cut)
-from hvc_core.skills.cuts import CutSearchConfig, SwitchTrial, graph_with_measured_cuts, measure_cut, start_frames
+from hvc_core.skills.cuts import CutSearchConfig, LeadIn, SwitchTrial, graph_with_measured_cuts, measure_cut, start_frames
 from hvc_core.skills.tracker import load_policy
 from hvc_core.skills.zoo import ZOO_DIR
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
@@ -35,7 +35,18 @@ def test_a_skill_handed_over_to_itself_at_the_same_frame_rolls_on_unchanged(ship
     trial = SwitchTrial(env.sim, clip, clip, policy, policy)
     exit_ = (3 + n // 2) % n
     assert trial.steps_to_exit(3, exit_) == n // 2 and trial.steps_after(exit_, 1.0) == n
-    assert trial(3, exit_, exit_, 1.0) is True
+    assert trial((-1, 3), exit_, exit_, 1.0) is True
+    np.testing.assert_array_equal(env.sim.data.qpos, expected)
+    # the same through a lead-in: run from frame 3 for half a cycle, into run at that frame,
+    # on for a cycle (back to the same frame), into run again for a cycle
+    obs = env.reset(start_frame=3)
+    for _ in range(n // 2 + 2 * n):
+        with torch.no_grad():
+            obs = env.step(policy(torch.as_tensor(obs)).numpy()).observation
+    expected = env.sim.data.qpos.copy()
+    chained = SwitchTrial(env.sim, clip, clip, policy, policy, leads=(LeadIn(clip, policy, exit_, exit_),))
+    assert (0, 3) in chained.starts(exit_, 12, 0.3) and chained.steps_to_exit(exit_, exit_) == n
+    assert chained((0, 3), exit_, exit_, 1.0) is True
     np.testing.assert_array_equal(env.sim.data.qpos, expected)
 
 
@@ -60,11 +71,14 @@ class FakeTrial:
     def __init__(self, a, b, table):
         self.a, self.b, self.table, self.calls = a, b, table, 0
 
+    def starts(self, exit_, count, window):
+        return [(-1, s) for s in start_frames(self.a, exit_, count, window)]
+
     def __call__(self, start, exit_, entry, cycles_after):
         self.calls += 1
         if exit_ == 3:
             return None
-        return start in self.table.get((exit_, entry), ())
+        return start[1] in self.table.get((exit_, entry), ())
 
 
 def test_measure_cut_keeps_the_pair_survived_most_often_then_the_closest_pose(segments):
@@ -130,3 +144,23 @@ def test_transitions_cut_cli_names_the_missing_expert(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "stand.pt" in err and "expected one <behaviour>.pt per behaviour" in err
     assert not (tmp_path / "g.json").exists()
+
+
+def test_chained_measurement_enters_each_segment_through_its_switches(segments, monkeypatch):
+    """With lead cuts, a → b trials also start in every p that may switch into a (a cyclic a
+    continuing itself is its own reference, not a lead-in), at the given cuts."""
+    import hvc_core.skills.cuts as cuts_module
+    seen = {}
+    name = {id(c): b for b, c in segments.items()}
+    monkeypatch.setattr(cuts_module, "measure_cut", lambda trial, window, cfg: seen.setdefault(
+        (name[id(trial.a)], name[id(trial.b)]), [(name[id(lead.clip)], lead.exit, lead.entry) for lead in trial.leads]))
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    lead_cuts = {("stand", "run"): (60, 5, 0.0), ("left_turn", "run"): (38, 7, 0.0), ("run", "run"): (0, 0, 0.0),
+                 ("run", "left_turn"): (19, 13, 0.0)}
+    from hvc_core.sim.humanoid import floor_model
+    from hvc_core.sim.physics import HumanoidSim
+    cuts_module.measure_cuts(graph, segments, {b: None for b in segments}, HumanoidSim(floor_model()), 0.3,
+                             lead_cuts=lead_cuts)
+    assert seen[("run", "left_turn")] == [("left_turn", 38, 7), ("stand", 60, 5)]
+    assert seen[("left_turn", "run")] == [("run", 19, 13)]
+    assert seen[("stand", "run")] == []

@@ -130,6 +130,17 @@ def gait_pose(clip, frames) -> np.ndarray:
     return np.concatenate([clip.qpos[frames, 7:], 0.1 * clip.qvel[frames, 6:]], axis=-1)
 
 
+def segment_steps(clip, entry: int, exit_: int) -> int:
+    """Steps of a segment of a clip from frame `entry` to its exit frame: for a cyclic clip the
+    way round the cycle, at least half a cycle; for a non-cyclic one up to `exit_`, or to the
+    clip end when the entry lies past it."""
+    n = clip.num_frames
+    if clip.cyclic:
+        steps = (exit_ - entry) % n
+        return steps + n if steps < n // 2 else steps
+    return exit_ - entry if exit_ > entry else n - 1 - entry
+
+
 def cut_frames(clip, exit_: bool, window: float = CUT_WINDOW) -> np.ndarray:
     """Candidate exit (or entry) frames of a clip: any frame of a cycle; else its last (first)
     `window` share of frames."""
@@ -230,12 +241,7 @@ class SwitchingEnv(TrackingEnv):
         """Steps of a segment of b from frame `entry` to its exit frame: for a cyclic clip the
         way round the cycle to `exit_`, at least half a cycle (so about one gait cycle); for
         a non-cyclic one up to `exit_`, or to the clip end when the entry lies past it."""
-        clip = self.segments[b]
-        n = clip.num_frames
-        if clip.cyclic:
-            steps = (exit_ - entry) % n
-            return steps + n if steps < n // 2 else steps
-        return exit_ - entry if exit_ > entry else n - 1 - entry
+        return segment_steps(self.segments[b], entry, exit_)
 
     def _next(self, b: str) -> str:
         row = self.graph["transitions"][b]

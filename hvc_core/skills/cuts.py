@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from hvc_core.sim.physics import HumanoidSim
-from hvc_core.skills.controllers import cut_frames, gait_pose, transition_cut
+from hvc_core.skills.controllers import cut_frames, gait_pose, segment_steps, transition_cut
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +39,26 @@ def clip_time(clip, frame: int) -> float:
     return frame / max(clip.num_frames - 1, 1)
 
 
-class SwitchTrial:
-    """Rolls skill a to an exit frame, then skill b from an entry frame, on one simulator."""
+@dataclasses.dataclass(frozen=True)
+class LeadIn:
+    """A way into a: skill p from its reference to p's exit frame, then a from `entry` on."""
 
-    def __init__(self, sim: HumanoidSim, clip_a, clip_b, policy_a, policy_b):
+    clip: object
+    policy: object
+    exit: int
+    entry: int
+
+
+class SwitchTrial:
+    """Rolls skill a to an exit frame, then skill b from an entry frame, on one simulator.
+    a starts either in its own reference (a start frame) or, through a `LeadIn`, from the
+    state another skill leaves at its switch into a (how a segment of a is entered in an
+    episode after the first)."""
+
+    def __init__(self, sim: HumanoidSim, clip_a, clip_b, policy_a, policy_b, leads: tuple[LeadIn, ...] = ()):
         self.sim, self.a, self.b = sim, clip_a, clip_b
         self.pa, self.pb = policy_a, policy_b
+        self.leads = leads
         self._obs = np.empty(sim.proprio_size + 1, np.float32)
 
     def _act(self, policy, t: float) -> np.ndarray:
@@ -54,35 +68,50 @@ class SwitchTrial:
         with torch.no_grad():
             return np.clip(policy(torch.as_tensor(self._obs)).numpy(), -1.0, 1.0)
 
-    def steps_to_exit(self, start: int, exit_: int) -> int:
-        """Steps of a from `start` to `exit_` (a cyclic clip runs at least half a cycle)."""
-        n = self.a.num_frames
-        if self.a.cyclic:
-            s = (exit_ - start) % n
-            return s + n if s < n // 2 else s
-        return exit_ - start
-
-    def steps_after(self, entry: int, cycles_after: float) -> int:
-        return int(round(cycles_after * self.b.num_frames)) if self.b.cyclic else self.b.num_frames - 1 - entry
-
-    def __call__(self, start: int, exit_: int, entry: int, cycles_after: float) -> bool | None:
-        """True: b completed its segment; False: fell after the switch; None: a fell first."""
-        a = self.a
-        k = start % a.num_frames
-        self.sim.set_state(a.qpos[k], a.qvel[k])
-        for i in range(self.steps_to_exit(start, exit_)):
-            self.sim.step(self._act(self.pa, clip_time(a, start + i)))
-            if self.sim.fatal_contact():
-                return None
-        for i in range(self.steps_after(entry, cycles_after)):
-            self.sim.step(self._act(self.pb, clip_time(self.b, entry + i)))
+    def _roll(self, clip, policy, first: int, steps: int) -> bool:
+        """Roll a skill from clip frame `first` for `steps`; False if it fell."""
+        for i in range(steps):
+            self.sim.step(self._act(policy, clip_time(clip, first + i)))
             if self.sim.fatal_contact():
                 return False
         return True
 
+    def steps_to_exit(self, start: int, exit_: int) -> int:
+        """Steps of a from `start` to `exit_`, as a segment of a runs (`segment_steps`)."""
+        return segment_steps(self.a, start, exit_)
+
+    def steps_after(self, entry: int, cycles_after: float) -> int:
+        return int(round(cycles_after * self.b.num_frames)) if self.b.cyclic else self.b.num_frames - 1 - entry
+
+    def starts(self, exit_: int, count: int, window: float) -> list[tuple[int, int]]:
+        """Starts as (lead, frame): lead −1 is a's reference at `frame`; lead i starts skill
+        `leads[i]` at `frame` of its own reference. `count` frames per way in."""
+        out = [(-1, s) for s in start_frames(self.a, exit_, count, window)]
+        for i, lead in enumerate(self.leads):
+            out += [(i, s) for s in start_frames(lead.clip, lead.exit, count, window)]
+        return out
+
+    def __call__(self, start: tuple[int, int], exit_: int, entry: int, cycles_after: float) -> bool | None:
+        """True: b completed its segment; False: fell after the switch; None: fell before it."""
+        lead_index, frame = start
+        if lead_index < 0:
+            k = frame % self.a.num_frames
+            self.sim.set_state(self.a.qpos[k], self.a.qvel[k])
+            a_from = frame
+        else:
+            lead = self.leads[lead_index]
+            k = frame % lead.clip.num_frames
+            self.sim.set_state(lead.clip.qpos[k], lead.clip.qvel[k])
+            if not self._roll(lead.clip, lead.policy, frame, segment_steps(lead.clip, frame, lead.exit)):
+                return None
+            a_from = lead.entry
+        if not self._roll(self.a, self.pa, a_from, self.steps_to_exit(a_from, exit_)):
+            return None
+        return self._roll(self.b, self.pb, entry, self.steps_after(entry, cycles_after))
+
 
 def start_frames(clip, exit_: int, count: int, window: float) -> list[int]:
-    """Starts of a that reach `exit_` the way a segment of a does: a cyclic clip from ½ to 1½
+    """Starts of a clip that reach `exit_` the way a segment does: a cyclic clip from ½ to 1½
     cycles before it; a non-cyclic one from frames within its entry window."""
     n = clip.num_frames
     if clip.cyclic:
@@ -95,8 +124,8 @@ def start_frames(clip, exit_: int, count: int, window: float) -> list[int]:
     return sorted({entries[i] for i in idx})
 
 
-def survival(trial: SwitchTrial, exit_: int, entry: int, starts: list[int], cycles_after: float) -> tuple[int, int]:
-    """(switches survived, switches made) over the given starts of a."""
+def survival(trial: SwitchTrial, exit_: int, entry: int, starts: list, cycles_after: float) -> tuple[int, int]:
+    """(switches survived, switches made) over the given starts (`SwitchTrial.starts`)."""
     results = [trial(s, exit_, entry, cycles_after) for s in starts]
     made = [r for r in results if r is not None]
     return int(sum(made)), len(made)
@@ -110,7 +139,7 @@ def measure_cut(trial: SwitchTrial, window: float, cfg: CutSearchConfig = CutSea
     dist = np.abs(gait_pose(clip_a, xs)[:, None, :] - gait_pose(clip_b, es)[None, :, :]).mean(-1)
     screened = []
     for i, x in enumerate(xs):
-        starts = start_frames(clip_a, int(x), cfg.screen_starts, window)
+        starts = trial.starts(int(x), cfg.screen_starts, window)
         for j, e in enumerate(es):
             ok, made = survival(trial, int(x), int(e), starts, cfg.cycles_after)
             if made:
@@ -120,7 +149,7 @@ def measure_cut(trial: SwitchTrial, window: float, cfg: CutSearchConfig = CutSea
     screened.sort(reverse=True)
 
     def confirm(x: int, e: int) -> tuple[int, int]:
-        return survival(trial, x, e, start_frames(clip_a, x, cfg.confirm_starts, window), cfg.cycles_after)
+        return survival(trial, x, e, trial.starts(x, cfg.confirm_starts, window), cfg.cycles_after)
 
     best = None
     for _, _, x, e, d in screened[: cfg.confirm_top]:
@@ -135,16 +164,22 @@ def measure_cut(trial: SwitchTrial, window: float, cfg: CutSearchConfig = CutSea
 
 
 def measure_cuts(graph: dict, clips: dict, experts: dict, sim: HumanoidSim, window: float,
-                 cfg: CutSearchConfig = CutSearchConfig(), on_cut=None) -> dict:
+                 cfg: CutSearchConfig = CutSearchConfig(), on_cut=None, lead_cuts: dict | None = None) -> dict:
     """Measured cuts for every permitted transition a → b of a graph ("a->b" → cut); a cyclic
     clip continuing itself keeps its seamless loop and is not measured. `clips` maps a
-    behaviour to its clip (at the control rate), `experts` to its single-clip skill."""
+    behaviour to its clip (at the control rate), `experts` to its single-clip skill. With
+    `lead_cuts` ((p, a) → (exit, entry, …), e.g. a switching env's `cuts`), a is also entered
+    through every permitted p → a at those cuts, not only from its reference."""
     cuts = {}
     for a, row in graph["transitions"].items():
+        leads = ()
+        if lead_cuts is not None:
+            leads = tuple(LeadIn(clips[p], experts[p], int(c[0]), int(c[1])) for (p, q), c in sorted(lead_cuts.items())
+                          if q == a and not (p == a and clips[a].cyclic))
         for b, w in row.items():
             if w <= 0 or (a == b and clips[a].cyclic):
                 continue
-            trial = SwitchTrial(sim, clips[a], clips[b], experts[a], experts[b])
+            trial = SwitchTrial(sim, clips[a], clips[b], experts[a], experts[b], leads)
             cuts[f"{a}->{b}"] = measure_cut(trial, window, cfg)
             if on_cut is not None:
                 on_cut(f"{a}->{b}", cuts[f"{a}->{b}"])
@@ -152,21 +187,26 @@ def measure_cuts(graph: dict, clips: dict, experts: dict, sim: HumanoidSim, wind
 
 
 def graph_with_measured_cuts(graph: dict, experts: str, library: str = "", cfg: CutSearchConfig = CutSearchConfig(),
-                             on_cut=None) -> dict:
+                             on_cut=None, chained: bool = False) -> dict:
     """A copy of a transition graph with its `cuts` measured by the skills `experts` ("zoo" or
-    a folder of <behaviour>.pt); any cuts the graph had are ignored and replaced."""
+    a folder of <behaviour>.pt), replacing any it had. `chained`: a segment of a is also
+    entered the ways an episode enters it, through each permitted p → a at the input graph's
+    cuts (its measured ones, else the pose-matched ones)."""
     from hvc_core.skills.controllers import CUT_WINDOW, SwitchingEnv
     from hvc_core.skills.distill import expert_paths
     from hvc_core.skills.tracker import _library, load_policy
     from hvc_core.tracking.env import TrackingConfig
 
     plain = {k: v for k, v in graph.items() if k not in ("cuts", "cuts_description")}
-    env = SwitchingEnv(_library(library), plain, TrackingConfig())
+    env = SwitchingEnv(_library(library), graph if chained else plain, TrackingConfig())
     policies = {b: load_policy(p)[0] for b, p in expert_paths(experts, env.behaviours).items()}
     window = float(graph.get("cut_window", CUT_WINDOW))
-    cuts = measure_cuts(plain, env.segments, policies, env.sim, window, cfg, on_cut)
+    cuts = measure_cuts(plain, env.segments, policies, env.sim, window, cfg, on_cut,
+                        lead_cuts=env.cuts if chained else None)
+    how = ("from a's reference and through every permitted p -> a at the previous cuts (chained)" if chained
+           else "from a's reference")
     return {**plain, "cuts_description": (
         "Measured by `hvc transitions cut`: for each transition a -> b, the exit frame of a and entry frame of b "
         "(among the cut_window candidates) at which b's single-clip skill, taking over from a's, most often "
-        f"completes its segment without a fall (experts: {experts}); 'survived' of 'switches' over starts of a; "
-        "'pose_matched' is the same measure for the best pose match."), "cuts": cuts}
+        f"completes its segment without a fall (experts: {experts}; a started {how}); 'survived' of 'switches' "
+        "over those starts; 'pose_matched' is the same measure for the best pose match."), "cuts": cuts}
