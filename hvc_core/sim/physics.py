@@ -46,14 +46,15 @@ class HumanoidSim:
     # --- state -----------------------------------------------------------------------------
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
         """Set the walker's generalized state (root + joints) and recompute derived quantities.
-        Controls and the solver's warm start are cleared too, so what follows (from the first
-        accelerometer reading on, which sees actuator forces) depends on the state alone, not
-        on what this simulator ran before: episodes are reproducible one by one."""
-        d = self.data
+        The actuators are set to hold the new pose and the solver's warm start is cleared, so
+        what follows (from the first accelerometer reading on, which sees actuator forces)
+        depends on the state alone, not on what this simulator ran before: episodes are
+        reproducible one by one."""
+        d, h = self.data, self.humanoid
         d.qpos[:] = qpos
         d.qvel[:] = 0.0 if qvel is None else qvel
         d.act[:] = 0.0
-        d.ctrl[:] = 0.0
+        d.ctrl[h.actuators] = h.pose_to_ctrl(d.qpos[h.joint_qpos])
         d.qacc_warmstart[:] = 0.0
         d.time = 0.0
         mujoco.mj_forward(self.model, d)
