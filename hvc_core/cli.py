@@ -255,7 +255,7 @@ def cmd_transitions_cut(args) -> int:
     from hvc_core.io import write_json_atomic
     from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.controllers import DEFAULT_TRANSITIONS, load_transitions
-    from hvc_core.skills.cuts import CutSearchConfig, graph_with_measured_cuts
+    from hvc_core.skills.cuts import CutSearchConfig, experts_along_graph, graph_with_measured_cuts
 
     def show(name, c):
         if not args.json:
@@ -270,10 +270,17 @@ def cmd_transitions_cut(args) -> int:
     except (CheckpointError, FileNotFoundError, ValueError, KeyError) as e:
         raise CliError(str(e)) from None
     write_json_atomic(args.out, out)
+    lib = args.clip_library or ""
+    before = experts_along_graph(args.transitions or DEFAULT_TRANSITIONS, args.experts, args.episodes, lib)
+    after = experts_along_graph(args.out, args.experts, args.episodes, lib)
+    summary = {"episodes": args.episodes, "experts_fraction_tracked_before": before["fraction_tracked"],
+               "experts_fraction_tracked_after": after["fraction_tracked"], "segments_after": after.get("segments", {})}
     if args.json:
-        print(json.dumps(out["cuts"], indent=2))
+        print(json.dumps({"cuts": out["cuts"], **summary}, indent=2))
     else:
         print(f"transition graph with measured cuts written to {args.out}")
+        print(f"the skills switching along it (held-out starts, {args.episodes} episodes): fraction tracked "
+              f"{before['fraction_tracked']:.3f} with the input's cuts -> {after['fraction_tracked']:.3f}")
     return 0
 
 
@@ -440,6 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     tcut.add_argument("--chained", action="store_true",
                       help="also enter each segment through the permitted switches into it, at the input's cuts")
     tcut.add_argument("--screen-starts", type=int, default=2, help="starts per way in when screening a pair (default 2)")
+    tcut.add_argument("--episodes", type=int, default=34,
+                      help="held-out episodes to evaluate the skills switching along the input and output graphs")
     tcut.add_argument("--json", action="store_true")
     tcut.set_defaults(func=cmd_transitions_cut)
 

@@ -210,3 +210,25 @@ def graph_with_measured_cuts(graph: dict, experts: str, library: str = "", cfg: 
         "(among the cut_window candidates) at which b's single-clip skill, taking over from a's, most often "
         f"completes its segment without a fall (experts: {experts}; a started {how}); 'survived' of 'switches' "
         "over those starts; 'pose_matched' is the same measure for the best pose match."), "cuts": cuts}
+
+
+class _MixturePolicy:
+    """An `ExpertMixture` behind the policy interface `evaluate` calls (tensor in, tensor out)."""
+
+    def __init__(self, mixture):
+        self.mixture = mixture
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.mixture(obs.numpy()))
+
+
+def experts_along_graph(transitions: str, experts: str, episodes: int = 34, library: str = "") -> dict:
+    """The single-clip skills themselves switching along a graph file (the one the 1-of-k input
+    names drives), evaluated like a switching controller on its held-out starts: the level a
+    controller distilled from them starts at."""
+    from hvc_core.skills.distill import ExpertMixture, expert_paths
+    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+
+    env = make_env({"controller": "switching", "transitions": str(transitions), "library": library}, "eval")
+    policies = {b: load_policy(p)[0] for b, p in expert_paths(experts, env.behaviours).items()}
+    return evaluate(_MixturePolicy(ExpertMixture(policies, env.behaviours)), env, episodes)
