@@ -269,7 +269,7 @@ def cmd_transitions_cut(args) -> int:
                                        chained=args.chained)
     except (CheckpointError, FileNotFoundError, ValueError, KeyError) as e:
         raise CliError(str(e)) from None
-    write_json_atomic(args.out, out)
+    write_json_atomic(args.out, out, sort_keys=False)
     lib = args.clip_library or ""
     before = experts_along_graph(args.transitions or DEFAULT_TRANSITIONS, args.experts, args.episodes, lib)
     after = experts_along_graph(args.out, args.experts, args.episodes, lib)

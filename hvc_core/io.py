@@ -33,8 +33,10 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         Path(tmp).write_text(text)
 
 
-def write_json_atomic(path: str | Path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+def write_json_atomic(path: str | Path, obj, sort_keys: bool = True) -> None:
+    """`sort_keys=False` where the order of keys means something (a transition graph's
+    behaviours are the order of the switching controller's 1-of-k input)."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n")
 
 
 def read_json(path: str | Path, what: str) -> dict:

@@ -164,3 +164,21 @@ def test_chained_measurement_enters_each_segment_through_its_switches(segments, 
     assert seen[("run", "left_turn")] == [("left_turn", 38, 7), ("stand", 60, 5)]
     assert seen[("left_turn", "run")] == [("run", 19, 13)]
     assert seen[("stand", "run")] == []
+
+
+def test_transitions_cut_cli_keeps_the_order_of_behaviours(tmp_path, monkeypatch, capsys):
+    """The behaviours' order is the order of the 1-of-k input: the written graph keeps it."""
+    import hvc_core.skills.cuts as cuts_module
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    cut = {"exit": 1, "entry": 2, "survived": 1, "switches": 1, "pose_distance": 0.1,
+           "pose_matched": {"exit": 1, "entry": 2, "survived": 1, "switches": 1, "pose_distance": 0.1}}
+    monkeypatch.setattr(cuts_module, "graph_with_measured_cuts",
+                        lambda g, *a, **k: {**g, "cuts": {"run->stand": cut}})
+    monkeypatch.setattr(cuts_module, "experts_along_graph",
+                        lambda path, *a: {"fraction_tracked": 0.5 if "out" in str(path) else 0.25})
+    out = tmp_path / "out.json"
+    assert main(["transitions", "cut", "--out", str(out), "--json"]) == 0
+    written = json.loads(out.read_text())
+    assert list(written["behaviours"]) == list(graph["behaviours"]) == ["stand", "run", "left_turn", "right_turn"]
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["experts_fraction_tracked_before"] == 0.25 and printed["experts_fraction_tracked_after"] == 0.5
