@@ -48,6 +48,14 @@ def test_a_skill_handed_over_to_itself_at_the_same_frame_rolls_on_unchanged(ship
     assert (0, 3) in chained.starts(exit_, 12, 0.3) and chained.steps_to_exit(exit_, exit_) == n
     assert chained((0, 3), exit_, exit_, 1.0) is True
     np.testing.assert_array_equal(env.sim.data.qpos, expected)
+    # a second entry from the same exit starts from the stored state at the switch: the same
+    # as rolling there afresh
+    chained((0, 3), exit_, (exit_ + 1) % n, 1.0)
+    after_cached = env.sim.data.qpos.copy()
+    fresh = SwitchTrial(env.sim, clip, clip, policy, policy, leads=(LeadIn(clip, policy, exit_, exit_),))
+    fresh((0, 3), exit_, (exit_ + 1) % n, 1.0)
+    np.testing.assert_array_equal(env.sim.data.qpos, after_cached)
+    assert not np.array_equal(after_cached, expected)
 
 
 def test_start_frames_reach_the_exit_as_a_segment_does(segments):

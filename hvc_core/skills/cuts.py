@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import torch
 
@@ -60,6 +61,9 @@ class SwitchTrial:
         self.pa, self.pb = policy_a, policy_b
         self.leads = leads
         self._obs = np.empty(sim.proprio_size + 1, np.float32)
+        # The body's full simulator state at the switch, per start, for the latest exit frame:
+        # the pairs (exit, entry) of one exit share the way there, so it is rolled once.
+        self._exit, self._at_switch = None, {}
 
     def _act(self, policy, t: float) -> np.ndarray:
         p = self.sim.proprio_size
@@ -93,6 +97,22 @@ class SwitchTrial:
 
     def __call__(self, start: tuple[int, int], exit_: int, entry: int, cycles_after: float) -> bool | None:
         """True: b completed its segment; False: fell after the switch; None: fell before it."""
+        if exit_ != self._exit:
+            self._exit, self._at_switch = exit_, {}
+        if start not in self._at_switch:
+            reached = self._roll_to_exit(start, exit_)
+            self._at_switch[start] = None
+            if reached:
+                self._at_switch[start] = mujoco.MjData(self.sim.model)
+                mujoco.mj_copyData(self._at_switch[start], self.sim.model, self.sim.data)
+        state = self._at_switch[start]
+        if state is None:
+            return None
+        mujoco.mj_copyData(self.sim.data, self.sim.model, state)
+        return self._roll(self.b, self.pb, entry, self.steps_after(entry, cycles_after))
+
+    def _roll_to_exit(self, start: tuple[int, int], exit_: int) -> bool:
+        """Place the body at a start and roll it (through the lead-in, if any) to a's exit."""
         lead_index, frame = start
         if lead_index < 0:
             k = frame % self.a.num_frames
@@ -103,11 +123,9 @@ class SwitchTrial:
             k = frame % lead.clip.num_frames
             self.sim.set_state(lead.clip.qpos[k], lead.clip.qvel[k])
             if not self._roll(lead.clip, lead.policy, frame, segment_steps(lead.clip, frame, lead.exit)):
-                return None
+                return False
             a_from = lead.entry
-        if not self._roll(self.a, self.pa, a_from, self.steps_to_exit(a_from, exit_)):
-            return None
-        return self._roll(self.b, self.pb, entry, self.steps_after(entry, cycles_after))
+        return self._roll(self.a, self.pa, a_from, self.steps_to_exit(a_from, exit_))
 
 
 def start_frames(clip, exit_: int, count: int, window: float) -> list[int]:
