@@ -262,16 +262,15 @@ def cmd_transitions_cut(args) -> int:
             p = c["pose_matched"]
             print(f"{name:24s} exit {c['exit']:3d} entry {c['entry']:3d}  survived {c['survived']}/{c['switches']}"
                   f"   (pose-matched exit {p['exit']} entry {p['entry']}: {p['survived']}/{p['switches']})", flush=True)
+    source, lib = args.transitions or DEFAULT_TRANSITIONS, args.clip_library or ""
     try:
-        graph = load_transitions(args.transitions or DEFAULT_TRANSITIONS)
+        graph = load_transitions(source)
         cfg = CutSearchConfig(screen_starts=args.screen_starts)
-        out = graph_with_measured_cuts(graph, args.experts, args.clip_library or "", cfg, on_cut=show,
-                                       chained=args.chained)
+        out = graph_with_measured_cuts(graph, args.experts, lib, cfg, on_cut=show, chained=args.chained)
     except (CheckpointError, FileNotFoundError, ValueError, KeyError) as e:
         raise CliError(str(e)) from None
     write_json_atomic(args.out, out, sort_keys=False)
-    lib = args.clip_library or ""
-    before = experts_along_graph(args.transitions or DEFAULT_TRANSITIONS, args.experts, args.episodes, lib)
+    before = experts_along_graph(source, args.experts, args.episodes, lib)
     after = experts_along_graph(args.out, args.experts, args.episodes, lib)
     summary = {"episodes": args.episodes, "experts_fraction_tracked_before": before["fraction_tracked"],
                "experts_fraction_tracked_after": after["fraction_tracked"], "segments_after": after.get("segments", {})}

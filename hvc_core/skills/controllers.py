@@ -238,9 +238,7 @@ class SwitchingEnv(TrackingEnv):
         return 2 * max(self.segments[b].num_frames for b in self.behaviours) * self.segments_per_episode
 
     def segment_frames(self, b: str, entry: int, exit_: int) -> int:
-        """Steps of a segment of b from frame `entry` to its exit frame: for a cyclic clip the
-        way round the cycle to `exit_`, at least half a cycle (so about one gait cycle); for
-        a non-cyclic one up to `exit_`, or to the clip end when the entry lies past it."""
+        """Steps of a segment of behaviour b from `entry` to `exit_` (`segment_steps`)."""
         return segment_steps(self.segments[b], entry, exit_)
 
     def _next(self, b: str) -> str:

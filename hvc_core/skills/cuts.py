@@ -23,6 +23,7 @@ import torch
 
 from hvc_core.sim.physics import HumanoidSim
 from hvc_core.skills.controllers import cut_frames, gait_pose, segment_steps, transition_cut
+from hvc_core.tracking.env import clip_phase
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,13 +32,6 @@ class CutSearchConfig:
     confirm_top: int = 8  # best screened pairs rolled again on more starts
     confirm_starts: int = 10
     cycles_after: float = 1.5  # a cyclic b must run this many cycles after the switch
-
-
-def clip_time(clip, frame: int) -> float:
-    """The policy's time input at a frame (sawtooth phase for cyclic clips), as in the env."""
-    if clip.cyclic:
-        return (frame % clip.num_frames) / clip.num_frames
-    return frame / max(clip.num_frames - 1, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +69,7 @@ class SwitchTrial:
     def _roll(self, clip, policy, first: int, steps: int) -> bool:
         """Roll a skill from clip frame `first` for `steps`; False if it fell."""
         for i in range(steps):
-            self.sim.step(self._act(policy, clip_time(clip, first + i)))
+            self.sim.step(self._act(policy, clip_phase(clip, first + i)))
             if self.sim.fatal_contact():
                 return False
         return True
@@ -100,11 +94,11 @@ class SwitchTrial:
         if exit_ != self._exit:
             self._exit, self._at_switch = exit_, {}
         if start not in self._at_switch:
-            reached = self._roll_to_exit(start, exit_)
-            self._at_switch[start] = None
-            if reached:
-                self._at_switch[start] = mujoco.MjData(self.sim.model)
-                mujoco.mj_copyData(self._at_switch[start], self.sim.model, self.sim.data)
+            state = None
+            if self._roll_to_exit(start, exit_):
+                state = mujoco.MjData(self.sim.model)
+                mujoco.mj_copyData(state, self.sim.model, self.sim.data)
+            self._at_switch[start] = state
         state = self._at_switch[start]
         if state is None:
             return None

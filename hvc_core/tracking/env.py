@@ -53,6 +53,14 @@ class EpisodeReference:
         return len(self.qpos)
 
 
+def clip_phase(clip: Clip, frames):
+    """The policy's normalized time input at clip frames: frame/(T−1), or for a cyclic clip
+    the sawtooth phase (frame mod T)/T."""
+    if clip.cyclic:
+        return (frames % clip.num_frames) / clip.num_frames
+    return frames / max(clip.num_frames - 1, 1)
+
+
 def loop_clip(clip: Clip, start: int, n_frames: int) -> dict[str, np.ndarray]:
     """Frames start..start+n_frames−1 of a clip, looping cyclic clips with their displacement."""
     idx = np.arange(start, start + n_frames)
@@ -61,7 +69,7 @@ def loop_clip(clip: Clip, start: int, n_frames: int) -> dict[str, np.ndarray]:
     qpos = clip.qpos[k].copy()
     qpos[:, :3] += cycles[:, None] * clip.cycle_displacement
     f = clip.features
-    phase = (k / clip.num_frames) if clip.cyclic else (k / max(clip.num_frames - 1, 1))
+    phase = np.asarray(clip_phase(clip, k))
     return {"qpos": qpos, "qvel": clip.qvel[k], "end_effectors": f["end_effectors"][k], "gyro": f["gyro"][k],
             "body_vel": f["body_vel"][k], "phase": phase.astype(np.float64), "k": k}
 
