@@ -129,13 +129,27 @@ def cmd_bench_env(args) -> int:
 
 # --- low-level skills --------------------------------------------------------------------
 INIT_FROM_CRITIC_WARMUP = 5000  # learner updates of critic-only training after --init-from
+DEFAULT_TRAIN_STEPS = 200_000  # env steps of a new train-ll run without --steps
 
 
-def cmd_train_ll(args) -> int:
+def _saved_run_config(run: str) -> dict:
+    """The config a run was started with (its config.json), or {} for a new run."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CliError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+
+
+def train_config(args):
+    """The SkillConfig a `train-ll` command line asks for. On --resume, the run's budget and
+    schedule (steps, actors, evaluation/checkpoint/log intervals) carry on unless given again,
+    so a bare `--resume` continues the run it was, not one with the default budget."""
     import dataclasses
 
-    from hvc_core.runs.checkpoint import CheckpointError
-    from hvc_core.skills.tracker import CONTROLLERS, SkillConfig, SkillTrainer
+    from hvc_core.skills.tracker import CONTROLLERS, SkillConfig
 
     if args.controller not in CONTROLLERS:
         raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
@@ -143,9 +157,12 @@ def cmd_train_ll(args) -> int:
         raise CliError("--clip is required for --controller clip")
     if args.init_from and args.experts:
         raise CliError("--init-from starts from a trained policy; it does not go with --experts")
+    saved = _saved_run_config(args.run) if args.resume else {}
+    steps = args.steps if args.steps is not None else int(saved.get("steps", DEFAULT_TRAIN_STEPS))
+    actors = args.actors if args.actors is not None else int(saved.get("system", {}).get("actors", 1))
     cfg = SkillConfig(controller=args.controller, clip=args.clip or "", library=args.clip_library or "",
-                      transitions=args.transitions or "", steps=args.steps, seed=args.seed)
-    cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=args.actors))
+                      transitions=args.transitions or "", steps=steps, seed=args.seed)
+    cfg = dataclasses.replace(cfg, system=dataclasses.replace(cfg.system, actors=actors))
     if args.eta is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, eta=args.eta))
     if args.lr_actor is not None:
@@ -171,6 +188,17 @@ def cmd_train_ll(args) -> int:
     if args.eval_every:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
                                   log_every=max(100, args.eval_every // 10))
+    elif saved:
+        cfg = dataclasses.replace(cfg, **{k: int(saved[k]) for k in ("eval_every", "checkpoint_every", "log_every")
+                                          if k in saved})
+    return cfg
+
+
+def cmd_train_ll(args) -> int:
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.tracker import SkillTrainer
+
+    cfg = train_config(args)
     try:
         trainer = SkillTrainer(cfg, args.run, resume=args.resume, serial=args.serial, ray_address=args.ray_address,
                                progress=not args.json)
@@ -391,8 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--clip", help="clip id to track (controller 'clip')")
     tll.add_argument("--controller", default="clip", help="clip | steerable | switching")
     tll.add_argument("--run", required=True, help="run folder, e.g. runs/run-09_04")
-    tll.add_argument("--steps", type=int, default=200_000, help="environment steps to train for (in total)")
-    tll.add_argument("--actors", type=int, default=1, help="Ray actors")
+    tll.add_argument("--steps", type=int, help="environment steps to train for, in total (default: "
+                     f"{DEFAULT_TRAIN_STEPS:,}; with --resume, the run's own)")
+    tll.add_argument("--actors", type=int, help="Ray actors (default 1; with --resume, the run's own)")
     tll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")
     tll.add_argument("--serial", action="store_true", help="run actor and learner in this process (no Ray)")
     tll.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")

@@ -89,6 +89,33 @@ def test_resume_continues_and_refuses_other_config(tmp_path):
     assert "learner.hidden" in str(e.value)
 
 
+def test_bare_resume_keeps_the_runs_budget_and_schedule(tmp_path):
+    """`train-ll --resume` without --steps/--actors/--eval-every continues the run's own budget
+    and intervals; given again, they change (the resumable keys)."""
+    from hvc_core.cli import DEFAULT_TRAIN_STEPS, build_parser, train_config
+    from hvc_core.skills.tracker import config_to_dict
+
+    run = tmp_path / "run"
+    run.mkdir()
+    started = dataclasses.replace(_cfg(steps=5_000_000, eval_every=300, checkpoint_every=300, log_every=30),
+                                  system=SystemConfig(actors=3))
+    (run / "config.json").write_text(json.dumps({"kind": "skill", **config_to_dict(started)}))
+    parse = build_parser().parse_args
+    cfg = train_config(parse(["train-ll", "--clip", "09_04", "--run", str(run), "--resume"]))
+    assert (cfg.steps, cfg.system.actors, cfg.eval_every, cfg.checkpoint_every, cfg.log_every) == (
+        5_000_000, 3, 300, 300, 30)
+    cfg = train_config(parse(["train-ll", "--clip", "09_04", "--run", str(run), "--resume", "--steps", "7000000",
+                              "--actors", "2", "--eval-every", "1000"]))
+    assert (cfg.steps, cfg.system.actors, cfg.eval_every, cfg.checkpoint_every, cfg.log_every) == (
+        7_000_000, 2, 1000, 1000, 100)
+    fresh = train_config(parse(["train-ll", "--clip", "09_04", "--run", str(tmp_path / "new")]))
+    assert (fresh.steps, fresh.system.actors, fresh.eval_every) == (DEFAULT_TRAIN_STEPS, 1, SkillConfig().eval_every)
+    (run / "config.json").write_text("{not json")
+    from hvc_core.cli import CliError
+    with pytest.raises(CliError, match="config.json: not valid JSON"):
+        train_config(parse(["train-ll", "--clip", "09_04", "--run", str(run), "--resume"]))
+
+
 def test_bad_checkpoints_get_clear_errors(tmp_path):
     missing = tmp_path / "nope.pt"
     with pytest.raises(CheckpointError, match="checkpoint not found"):
