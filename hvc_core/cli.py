@@ -237,6 +237,19 @@ def cmd_eval_ll(args) -> int:
             policy, cfg = load_policy(path)
         except CheckpointError as e:
             raise CliError(str(e)) from None
+        if args.transitions:
+            if cfg["controller"] != "switching":
+                raise CliError(f"--transitions: {path} is a {cfg['controller']!r} skill; only a switching "
+                               "controller runs on a transition graph")
+            from hvc_core.skills.controllers import behaviour_mismatch
+            try:
+                why = behaviour_mismatch(args.transitions, cfg.get("transitions", ""))
+            except (FileNotFoundError, ValueError) as e:
+                raise CliError(str(e)) from None
+            if why:
+                raise CliError(f"--transitions {args.transitions}: {why} of {path}; the policy's 1-of-k input "
+                               "would mean other behaviours")
+            cfg = {**cfg, "transitions": args.transitions}
         env = make_env(cfg, "eval", seed=args.seed)
         res = evaluate(policy, env, args.episodes)
         rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
@@ -447,6 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
     ell.add_argument("target", nargs="?", help="run folder or checkpoint file")
     ell.add_argument("--zoo", action="store_true", help="evaluate every shipped skill")
     ell.add_argument("--episodes", type=int, default=10)
+    ell.add_argument("--transitions", help="switching controllers: evaluate on this transition-graph file "
+                     "(same behaviours) instead of the run's own, e.g. the shipped one after training on another")
     ell.add_argument("--seed", type=int, default=0)
     ell.add_argument("--json", action="store_true")
     ell.set_defaults(func=cmd_eval_ll)

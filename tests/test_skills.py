@@ -386,3 +386,25 @@ def test_evaluation_splits_joint_velocity_error_by_body_part(shipped_library):
     shares = [res[f"energy_qvel_{p}"] for p in parts]
     assert min(shares) > 0
     assert sum(shares) == pytest.approx(res["energy_qvel"], rel=1e-9)
+
+
+def test_eval_ll_on_another_transition_graph(tmp_path, capsys):
+    """--transitions evaluates a switching controller on another graph over its behaviours
+    (here every segment leads to stand), and refuses other skills and other behaviours."""
+    graph = json.loads(DEFAULT_TRANSITIONS.read_text())
+    graph["transitions"] = {b: {"stand": 1} for b in graph["behaviours"]}
+    graph["cuts"] = {k: v for k, v in graph["cuts"].items() if k.endswith("->stand")}
+    (tmp_path / "stops.json").write_text(json.dumps(graph))
+    shipped = "hvc_core/data/skills/switching.pt"
+    assert main(["eval-ll", shipped, "--episodes", "3", "--json", "--transitions", str(tmp_path / "stops.json")]) == 0
+    ways = json.loads(capsys.readouterr().out)["segments"]
+    assert sum(w.startswith("start->") for w in ways) >= 1
+    assert all(w.endswith("->stand") for w in ways if not w.startswith("start->"))
+    assert main(["eval-ll", shipped, "--episodes", "3", "--json"]) == 0  # its own graph goes on into the run
+    assert any(w.endswith("->run") for w in json.loads(capsys.readouterr().out)["segments"])
+    assert main(["eval-ll", "hvc_core/data/skills/run.pt", "--transitions", str(tmp_path / "stops.json")]) == 2
+    assert "only a switching controller" in capsys.readouterr().err
+    graph["behaviours"]["stand"] = "82_18"
+    (tmp_path / "other.json").write_text(json.dumps(graph))
+    assert main(["eval-ll", shipped, "--transitions", str(tmp_path / "other.json")]) == 2
+    assert "82_18" in capsys.readouterr().err

@@ -346,3 +346,25 @@ def test_learner_updates_per_trajectory_while_the_critic_warms_up(tmp_path, warm
     added = tr.system.replay.added
     # the first call's 4 trajectories leave replay below min_replay = 8: no updates owed for them
     assert tr.learner.steps == int(per_traj * (added - 4))
+
+
+def test_init_from_a_switching_controller_on_another_graph_over_the_same_behaviours(tmp_path):
+    """Other transition weights keep the policy's task (its 1-of-k input names the same
+    behaviours); another behaviour set is refused, naming both, before anything is written."""
+    graph = json.loads(open("hvc_core/data/transitions.json").read())
+    graph["transitions"]["run"] = {"run": 1, "left_turn": 1, "right_turn": 1, "stand": 3}
+    (tmp_path / "stops.json").write_text(json.dumps(graph))
+    shipped = "hvc_core/data/skills/switching.pt"
+    cfg = SkillConfig(controller="switching", transitions=str(tmp_path / "stops.json"), init_from=shipped,
+                      **{**SMALL, "learner": LearnerConfig(critic_warmup=10**6)})
+    tr = SkillTrainer(cfg, tmp_path / "run", serial=True, progress=False)
+    assert torch.equal(tr.learner.policy.state_dict()["net.0.weight"],
+                       load_checkpoint(shipped)["learner"]["policy"]["net.0.weight"])
+    tr.close()
+    graph["behaviours"]["run"] = "16_36"
+    (tmp_path / "other.json").write_text(json.dumps(graph))
+    with pytest.raises(CheckpointError) as e:
+        SkillTrainer(dataclasses.replace(cfg, transitions=str(tmp_path / "other.json")), tmp_path / "other",
+                     serial=True, progress=False)
+    assert "transitions (behaviours" in str(e.value) and "16_36" in str(e.value) and shipped in str(e.value)
+    assert not (tmp_path / "other").exists()

@@ -123,6 +123,14 @@ def load_transitions(path: str | Path) -> dict:
     return g
 
 
+def behaviour_mismatch(transitions_a: str, transitions_b: str) -> str:
+    """'' when two graph files (either '' for the shipped one) name the same behaviours, with
+    the same clips, in the same order, so a switching policy's 1-of-k input means the same in
+    both; else what differs."""
+    a, b = (load_transitions(t or DEFAULT_TRANSITIONS)["behaviours"] for t in (transitions_a, transitions_b))
+    return "" if list(a.items()) == list(b.items()) else f"behaviours {a} against {b}"
+
+
 def gait_pose(clip, frames) -> np.ndarray:
     """What two poses are compared on to find similar gait points: joint angles and joint
     velocities (scaled by 0.1 s, so 1 rad/s weighs as 0.1 rad), which tell the phase of a

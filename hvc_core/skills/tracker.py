@@ -30,7 +30,7 @@ CONTROLLERS = ("clip", "steerable", "switching")
 # Keys that may differ on --resume: budget and resources, not the experiment.
 RESUMABLE_CHANGES = {"steps", "system.actors", "eval_every", "checkpoint_every", "log_every", "eval_episodes"}
 # Keys that must agree with an --init-from source: the task and the network shapes.
-INIT_FROM_MUST_MATCH = ("controller", "clip", "library", "transitions", "held_out_every", "tracking.",
+INIT_FROM_MUST_MATCH = ("controller", "clip", "library", "held_out_every", "tracking.",
                         "learner.hidden", "learner.sigma")
 
 
@@ -271,6 +271,13 @@ class SkillTrainer:
         src = config_to_dict(config_from_dict(data["config"]))
         diffs = [k for k in config_differences(src, self.cfg_dict)
                  if any(k == m or (m.endswith(".") and k.startswith(m)) for m in INIT_FROM_MUST_MATCH)]
+        if src.get("transitions", "") != self.cfg_dict.get("transitions", "") and self.cfg.controller == "switching":
+            # another graph over the same behaviours (e.g. other transition weights) is the same
+            # policy's task: its 1-of-k input means the same behaviour in both
+            from hvc_core.skills.controllers import behaviour_mismatch
+            why = behaviour_mismatch(src.get("transitions", ""), self.cfg_dict.get("transitions", ""))
+            if why:
+                diffs.append(f"transitions ({why}: the source's, this run's)")
         if diffs:
             raise CheckpointError(f"{path}: --init-from source differs from this run in {diffs}; "
                                   "it must be a policy for the same task and network")
