@@ -408,3 +408,17 @@ def test_eval_ll_on_another_transition_graph(tmp_path, capsys):
     (tmp_path / "other.json").write_text(json.dumps(graph))
     assert main(["eval-ll", shipped, "--transitions", str(tmp_path / "other.json")]) == 2
     assert "82_18" in capsys.readouterr().err
+
+
+def test_evaluation_reports_joint_speeds_of_walker_and_reference():
+    """Over whole cycles the reference's joint speed is the clip's own; E_qvel bounds the gap."""
+    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    policy, cfg = load_policy("hvc_core/data/skills/run.pt")
+    env = make_env(cfg, "eval")
+    env.start_frames = np.array([0])
+    res = evaluate(policy, env, episodes=1)
+    assert res["fraction_tracked"] == 1.0 and res["episode_length"] == 4 * env.clip.num_frames  # four cycles
+    clip_speed = np.abs(env.clip.qvel[:, env.humanoid.joint_qvel]).mean()
+    assert res["reference_joint_speed"] == pytest.approx(clip_speed, rel=1e-9)
+    assert res["joint_speed"] > 0
+    assert res["energy_qvel"] >= abs(res["joint_speed"] - res["reference_joint_speed"]) - 1e-12

@@ -141,7 +141,9 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts (spread
     evenly over the env's start frames), with E_qvel split into the shares of the body parts
-    (`energy_qvel_legs` …, summing to `energy_qvel`). For an env with seams (the switching controller),
+    (`energy_qvel_legs` …, summing to `energy_qvel`) and the mean joint speed |q_vel| of the
+    walker and of its reference (`joint_speed`, `reference_joint_speed`: a walker that moves
+    its joints faster than the reference shows it here). For an env with seams (the switching controller),
     also `segments`: for each way into a segment ("start->b" or "a->b"), how many segments
     were entered that way and how many of them ended in a fall, i.e. where it falls."""
     starts = list(env.start_frames)
@@ -151,6 +153,7 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
     segments: dict[str, dict[str, int]] = {}
     parts = env.humanoid.joint_parts()
     qvel_parts = {p: [] for p in parts}  # each part's share of E_qvel (the shares sum to it)
+    speeds, ref_speeds = [], []  # mean |joint velocity| of the walker and of its reference
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
         ep_r, n, budget = [], 0, env.episode_budget
@@ -164,7 +167,10 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
             ep_r.append(res.reward)
             ref = env.reference_features(env.frame)
             headings.append(heading_error(env.sim.data.qpos[3:7], ref.root_quat))
-            dv = np.abs(env.sim.data.qvel[env.humanoid.joint_qvel] - ref.joints_vel)
+            qvel = env.sim.data.qvel[env.humanoid.joint_qvel]
+            dv = np.abs(qvel - ref.joints_vel)
+            speeds.append(np.abs(qvel).mean())
+            ref_speeds.append(np.abs(ref.joints_vel).mean())
             for p, idx in parts.items():
                 qvel_parts[p].append(dv[idx].sum() / len(dv))
             for k, v in res.energies.items():
@@ -189,7 +195,8 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
            "episode_length": float(np.mean(lengths)),
            **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
            **{f"energy_qvel_{p}": float(np.mean(v)) for p, v in qvel_parts.items()},
-           "heading_error": float(np.mean(headings))}
+           "heading_error": float(np.mean(headings)),
+           "joint_speed": float(np.mean(speeds)), "reference_joint_speed": float(np.mean(ref_speeds))}
     if segments:
         out["segments"] = dict(sorted(segments.items()))
     if record:
