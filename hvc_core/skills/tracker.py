@@ -282,7 +282,10 @@ class SkillTrainer:
             # another graph over the same behaviours (e.g. other transition weights) is the same
             # policy's task: its 1-of-k input means the same behaviour in both
             from hvc_core.skills.controllers import behaviour_mismatch
-            why = behaviour_mismatch(src.get("transitions", ""), self.cfg_dict.get("transitions", ""))
+            try:
+                why = behaviour_mismatch(src.get("transitions", ""), self.cfg_dict.get("transitions", ""))
+            except (FileNotFoundError, ValueError) as e:
+                raise CheckpointError(f"{path}: cannot compare its transition graph with this run's ({e})") from None
             if why:
                 diffs.append(f"transitions ({why}: the source's, this run's)")
         if diffs:
