@@ -1,4 +1,5 @@
 """Controllers, fragments and the skill CLI."""
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ from hvc_core.cli import main
 from hvc_core.skills.controllers import STEER_RANGE, SteerableEnv, SwitchingEnv, load_transitions, DEFAULT_TRANSITIONS
 from hvc_core.skills.learner import LearnerConfig
 from hvc_core.skills.tracker import SkillConfig, SkillTrainer
-from hvc_core.tracking.env import TrackingConfig
+from hvc_core.tracking.env import TrackingConfig, TrackingEnv
 from hvc_core.tracking.reward import tracking_reward
 from hvc_core.training.system import SystemConfig
 from scipy.spatial.transform import Rotation
@@ -422,3 +423,52 @@ def test_evaluation_reports_joint_speeds_of_walker_and_reference():
     assert res["reference_joint_speed"] == pytest.approx(clip_speed, rel=1e-9)
     assert res["joint_speed"] > 0
     assert res["energy_qvel"] >= abs(res["joint_speed"] - res["reference_joint_speed"]) - 1e-12
+
+
+def test_blend_seam_cross_fades_out_of_the_continued_motion():
+    from hvc_core.skills.controllers import blend_seam
+    nq = 7 + 1
+    motion = np.zeros((10, nq))
+    motion[:, 3] = 1.0
+    motion[:, 0] = 0.1 * np.arange(10)  # 0.1 per frame along x
+    motion[:, 2] = 1.0
+    motion[:, 7] = 0.2 * np.arange(10)  # a joint moving on
+    prev, tail = motion[2:4], motion[3:]
+    # a motion cross-faded into its own continuation is that motion
+    np.testing.assert_allclose(blend_seam(prev, motion[3:], 4, tail), motion[3:], atol=1e-12)
+    # into a still, lower pose: joints and height fade out of the moving tail, hand-computed
+    seg = np.zeros((6, nq))
+    seg[:, 3], seg[:, 0], seg[:, 2] = 1.0, 0.3, 0.8
+    q = blend_seam(prev, seg, 3, tail)  # weights 1/4, 2/4, 3/4 at tail frames 3, 4, 5
+    np.testing.assert_allclose(q[:4, 7], [0.75 * 0.6, 0.5 * 0.8, 0.25 * 1.0, 0.0])
+    np.testing.assert_allclose(q[:4, 2], [0.95, 0.9, 0.85, 0.8])
+    np.testing.assert_allclose(np.diff(q[:, 0]), [0.075, 0.05, 0.025, 0, 0])
+    held = blend_seam(prev, seg, 3)  # holding prev[-1]: the joint stays at 0.6 while fading
+    np.testing.assert_allclose(held[:4, 7], [0.75 * 0.6, 0.5 * 0.6, 0.25 * 0.6, 0.0])
+    short = blend_seam(prev, seg, 3, tail[:2])  # a continuation shorter than the blend is held at its end
+    np.testing.assert_allclose(short[:4, 7], [0.75 * 0.6, 0.5 * 0.8, 0.25 * 0.8, 0.0])
+
+
+def test_switching_cross_fade_keeps_a_run_continuing_itself(shipped_library, tmp_path):
+    """With seam 'crossfade' a run → run seam (same cycle, cut (0, 0)) leaves the looped run
+    as it is; with 'hold' its blend fades out of a frozen pose."""
+    graph = load_transitions(DEFAULT_TRANSITIONS)
+    graph["transitions"] = {b: {"run": 1} for b in graph["behaviours"]}
+    graph["cuts"] = {k: v for k, v in graph["cuts"].items() if k.endswith("->run")}
+    refs = {}
+    for seam in ("hold", "crossfade"):
+        env = SwitchingEnv(shipped_library, {**graph, "seam": seam}, TrackingConfig(), seed=0)
+        run_start = int(env._segment_starts()[env.behaviours.index("run")])
+        assert env.start_of(run_start) == ("run", 0)
+        env.reset(start_frame=run_start)
+        assert env.sequence == ["run"] * env.segments_per_episode
+        refs[seam] = env.ref
+    loop = TrackingEnv(shipped_library["09_04"], TrackingConfig())
+    loop.config = dataclasses.replace(loop.config, cycles_per_episode=20)
+    n = len(refs["crossfade"])
+    looped = loop.episode_reference(0).qpos[:n]
+    np.testing.assert_allclose(refs["crossfade"].qpos, looped, atol=1e-9)
+    assert np.abs(refs["hold"].qpos[:, 7:] - looped[:, 7:]).max() > 0.1
+    (tmp_path / "bad.json").write_text(json.dumps({**graph, "seam": "morph"}))
+    with pytest.raises(ValueError, match="field 'seam' must be one of"):
+        load_transitions(tmp_path / "bad.json")

@@ -14,7 +14,9 @@ Both are tracking environments whose episode reference is built at reset:
   cycle from its entry to its exit), placed so that its start root pose continues the
   previous segment's end (position and heading), and a kinematic blend at the seam (8
   frames, longer where the root speed changes by more than 6 m/s² allows) carries root
-  velocity, height, orientation and joint angles across (`blend_seam`); velocities and
+  velocity, height, orientation and joint angles across (`blend_seam`: out of the previous
+  segment's held last pose, or with the graph's "seam": "crossfade" out of its motion
+  continued past the exit, so that a run keeps stepping while it fades out); velocities and
   posed features are then derived from the blended episode as for a clip. Switches happen
   at segment ends. A 1-of-k input names the current behaviour. Episodes start at a random
   frame of a random behaviour.
@@ -33,6 +35,8 @@ from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
 STEER_RANGE = 1.5
 DEFAULT_TRANSITIONS = Path(__file__).resolve().parent.parent / "data" / "transitions.json"
 CUT_WINDOW = 0.3  # share of a non-cyclic clip's frames within which it is entered / left
+SEAMS = ("hold", "crossfade")  # the graph's 'seam': fade out of the held last pose, or of the motion going on
+SEAM_TAIL = 40  # frames a segment is continued past its exit for a cross-fade (longer than any blend)
 
 
 def _yaw_rotation(yaw: np.ndarray) -> Rotation:
@@ -117,6 +121,8 @@ def load_transitions(path: str | Path) -> dict:
             raise ValueError(f"{path}: field 'cuts.{key}' names no permitted transition 'a->b' of 'transitions'")
         if not all(isinstance(cut.get(k), int) and cut[k] >= 0 for k in ("exit", "entry")):
             raise ValueError(f"{path}: field 'cuts.{key}' needs non-negative integer 'exit' and 'entry' frames")
+    if g.get("seam", "hold") not in SEAMS:
+        raise ValueError(f"{path}: field 'seam' must be one of {SEAMS}, got {g['seam']!r}")
     w = g.get("cut_window", CUT_WINDOW)
     if not isinstance(w, (int, float)) or not 0.0 < w <= 0.5:
         raise ValueError(f"{path}: field 'cut_window' must be a number in (0, 0.5], got {w!r}")
@@ -183,6 +189,7 @@ class SwitchingEnv(TrackingEnv):
         self.segments_per_episode = segments_per_episode
         self.blend_frames = blend_frames
         self.max_accel = max_accel  # m/s²: longest root speed change per second a seam may ask for
+        self.seam = graph.get("seam", "hold")  # what the blend fades out of (`blend_seam`)
         first = clips[graph["behaviours"][self.behaviours[0]]]
         super().__init__(first, config, seed=seed, start_frames=[0], **kw)
         rate = self.clip.frame_rate
@@ -263,16 +270,21 @@ class SwitchingEnv(TrackingEnv):
             nxt = self._next(b)
             exit_, next_entry, _ = self.cuts[(b, nxt)]
             steps = self.segment_frames(b, entry, exit_)
-            d = loop_clip(self.segments[b], entry, steps + 1)
+            clip = self.segments[b]
+            more = 0 if self.seam == "hold" else (SEAM_TAIL if clip.cyclic else
+                                                  min(SEAM_TAIL, clip.num_frames - 1 - (entry + steps)))
+            d = loop_clip(clip, entry, steps + 1 + more)  # with its continuation past the exit
             d["blended"] = np.zeros(len(d["qpos"]), bool)
             if prev is not None:
                 dyaw = _heading(prev[-1, 3:7]) - _heading(d["qpos"][0, 3:7])
                 target = np.r_[prev[-1, :2], d["qpos"][0, 2]]
                 d = _rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
                 blend = self.seam_frames(prev[-2:], d["qpos"][:2])
-                d["qpos"] = blend_seam(prev[-2:], d["qpos"], blend)
+                d["qpos"] = blend_seam(prev[-2:], d["qpos"], blend, tail)
                 d["blended"][:blend] = True  # the blend and the frame before the seam change velocities
                 parts[-1]["blended"][-1] = True
+            tail = d["qpos"][steps:] if self.seam == "crossfade" else None
+            d = {k: v[:steps + 1] for k, v in d.items()}
             one_hot = np.zeros((len(d["qpos"]), len(self.behaviours)))
             one_hot[:, self.behaviours.index(b)] = 1.0
             d["inputs"] = one_hot
@@ -307,26 +319,43 @@ class SwitchingEnv(TrackingEnv):
         return np.array(obs), np.array(act, np.float32)
 
 
-def blend_seam(prev: np.ndarray, seg: np.ndarray, frames: int) -> np.ndarray:
+def blend_seam(prev: np.ndarray, seg: np.ndarray, frames: int, tail: np.ndarray | None = None) -> np.ndarray:
     """Kinematic blend from the end of one segment into the next (whose first pose sits where
     `prev[-1]` is, same heading): over `frames` frames with weights w = i/(frames+1), the
-    root's per-frame ground displacement goes from the previous segment's last one to the new
+    root's per-frame ground displacement goes from the previous motion's to the new
     segment's own, the root height and orientation (slerp) and the joint angles from the
-    previous end pose to the new segment's. `prev` holds the last two poses before the seam."""
+    previous motion's poses to the new segment's. `prev` holds the last two poses before the
+    seam. The previous motion is `tail`, the previous segment's own poses continued past the
+    seam (tail[0] = prev[-1]; a cross-fade: a run keeps stepping while it fades out); without
+    one, or past its end, it holds the pose of prev[-1] while moving on at its last ground
+    displacement."""
     q = seg.copy()
     m = min(frames, len(q))
     w = (np.arange(m) + 1) / (m + 1)
-    last, last_step = prev[-1], prev[-1, :2] - prev[-2, :2]
+    held = _hold(prev, m + 1)
+    if tail is None:
+        tail = held
+    elif len(tail) < m + 1:  # past the continuation's end: hold its last pose
+        tail = np.concatenate([tail, _hold(tail[-2:], m + 2 - len(tail))[1:]]) if len(tail) > 1 else held
+    tail = tail[:m + 1]
     steps = np.diff(seg[:, :2], axis=0)
     k = min(m, len(steps))
-    steps[:k] = (1 - w[:k, None]) * last_step + w[:k, None] * steps[:k]
+    tail_steps = np.diff(tail[:, :2], axis=0)
+    steps[:k] = (1 - w[:k, None]) * tail_steps[:k] + w[:k, None] * steps[:k]
     q[1:, :2] = q[0, :2] + np.cumsum(steps, axis=0)
-    q[:m, 2] = (1 - w) * last[2] + w * seg[:m, 2]
-    r_last = Rotation.from_quat(last[[4, 5, 6, 3]])
-    rel = (r_last.inv() * Rotation.from_quat(seg[:m][:, [4, 5, 6, 3]])).as_rotvec()
-    q[:m, 3:7] = (r_last * Rotation.from_rotvec(rel * w[:, None])).as_quat()[:, [3, 0, 1, 2]]
-    q[:m, 7:] = (1 - w[:, None]) * last[7:] + w[:, None] * seg[:m, 7:]
+    q[:m, 2] = (1 - w) * tail[:m, 2] + w * seg[:m, 2]
+    r_tail = Rotation.from_quat(tail[:m][:, [4, 5, 6, 3]])
+    rel = (r_tail.inv() * Rotation.from_quat(seg[:m][:, [4, 5, 6, 3]])).as_rotvec()
+    q[:m, 3:7] = (r_tail * Rotation.from_rotvec(rel * w[:, None])).as_quat()[:, [3, 0, 1, 2]]
+    q[:m, 7:] = (1 - w[:, None]) * tail[:m, 7:] + w[:, None] * seg[:m, 7:]
     return q
+
+
+def _hold(prev: np.ndarray, n: int) -> np.ndarray:
+    """n poses from prev[-1] on: the same pose, its root moving on by its last ground step."""
+    out = np.repeat(prev[-1:], n, axis=0)
+    out[:, :2] = prev[-1, :2] + np.arange(n)[:, None] * (prev[-1, :2] - prev[-2, :2])
+    return out
 
 
 def make_controller_env(cfg, lib: dict, seed: int):
