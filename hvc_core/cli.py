@@ -359,6 +359,12 @@ def cmd_app(args) -> int:
     os.execve(sys.executable, cmd, dict(os.environ, HVC_RUNS_DIR=str(runs)))
 
 
+def _run(argv: list[str]) -> int:
+    """Run one hvc command from its command line (its defaults are the parser's)."""
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
 def cmd_demo(args) -> int:
     """The main job on the embedded default: clip library, env benchmark, shipped skills
     evaluated, fragment library built, a rollout video, and how to open the dashboard."""
@@ -368,19 +374,19 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"== shipped clip library ({DEFAULT_LIBRARY.name}) ==")
-    cmd_mocap_list(argparse.Namespace(clip_library=str(DEFAULT_LIBRARY), json=False))
+    _run(["mocap", "list", "--library", str(DEFAULT_LIBRARY)])
     print("\n== hvc bench env ==")
-    cmd_bench_env(argparse.Namespace(steps=args.steps, vision_steps=args.vision_steps, seed=0, json=False))
+    _run(["bench", "env", "--steps", str(args.steps), "--vision-steps", str(args.vision_steps)])
     zoo = dict(zoo_entries())
     if not zoo:
         print(f"\n(no shipped skills in {ZOO_DIR})")
         return 0
     print("\n== shipped skills, held-out start times (hvc eval-ll --zoo) ==")
-    cmd_eval_ll(argparse.Namespace(zoo=True, target=None, episodes=args.episodes, seed=0, json=False))
+    _run(["eval-ll", "--zoo", "--episodes", str(args.episodes)])
     clips = [zoo[n] for n in STANDARD_SKILLS if n in zoo]
     print("\n== control fragments (hvc fragments build) ==")
-    cmd_fragments_build(argparse.Namespace(skills=[str(p) for p in clips], length=3, duplicate=1,
-                                           out=str(out / "fragments.json"), json=False))
+    _run(["fragments", "build", "--skills", *[str(p) for p in clips], "--length", "3",
+          "--out", str(out / "fragments.json")])
     if "run" in zoo:
         from analyses.skills import rollout
         from hvc_core.mocap.playback import write_video

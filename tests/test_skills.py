@@ -472,3 +472,16 @@ def test_switching_cross_fade_keeps_a_run_continuing_itself(shipped_library, tmp
     (tmp_path / "bad.json").write_text(json.dumps({**graph, "seam": "morph"}))
     with pytest.raises(ValueError, match="field 'seam' must be one of"):
         load_transitions(tmp_path / "bad.json")
+
+
+def test_demo_runs_every_step_on_the_shipped_default(tmp_path, capsys):
+    """The main command end to end (small budgets): each step it runs through the parser."""
+    assert main(["demo", "--steps", "20", "--vision-steps", "5", "--episodes", "1", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    table = [line.split() for line in out.split("== shipped skills")[1].splitlines()[2:8]]
+    assert [row[0] for row in table] == ["left_turn", "right_turn", "run", "stand", "steerable", "switching"]
+    assert all(0 < float(row[-2]) <= 1 for row in table)  # mean reward (the clip column may be empty)
+    frags = json.loads((tmp_path / "fragments.json").read_text())
+    assert len(frags["fragments"]) == 61
+    assert (tmp_path / "run_rollout.mp4").stat().st_size > 1000
+    assert "hvc app" in out
