@@ -264,7 +264,7 @@ class SwitchingEnv(TrackingEnv):
     def episode_reference(self, start_frame: int) -> EpisodeReference:
         b, entry = self.start_of(start_frame)
         parts, seq, seams, t = [], [], [], 0
-        prev = None  # the previous segment's poses
+        prev = tail = None  # the previous segment's poses, and its motion past its exit
         for s in range(self.segments_per_episode):
             seq.append(b)
             nxt = self._next(b)
@@ -332,12 +332,7 @@ def blend_seam(prev: np.ndarray, seg: np.ndarray, frames: int, tail: np.ndarray 
     q = seg.copy()
     m = min(frames, len(q))
     w = (np.arange(m) + 1) / (m + 1)
-    held = _hold(prev, m + 1)
-    if tail is None:
-        tail = held
-    elif len(tail) < m + 1:  # past the continuation's end: hold its last pose
-        tail = np.concatenate([tail, _hold(tail[-2:], m + 2 - len(tail))[1:]]) if len(tail) > 1 else held
-    tail = tail[:m + 1]
+    tail = _continued(prev[-2:], m + 2)[1:] if tail is None or len(tail) < 2 else _continued(tail, m + 1)
     steps = np.diff(seg[:, :2], axis=0)
     k = min(m, len(steps))
     tail_steps = np.diff(tail[:, :2], axis=0)
@@ -351,11 +346,13 @@ def blend_seam(prev: np.ndarray, seg: np.ndarray, frames: int, tail: np.ndarray 
     return q
 
 
-def _hold(prev: np.ndarray, n: int) -> np.ndarray:
-    """n poses from prev[-1] on: the same pose, its root moving on by its last ground step."""
-    out = np.repeat(prev[-1:], n, axis=0)
-    out[:, :2] = prev[-1, :2] + np.arange(n)[:, None] * (prev[-1, :2] - prev[-2, :2])
-    return out
+def _continued(poses: np.ndarray, n: int) -> np.ndarray:
+    """The first n of `poses` (at least two), continued past their end by holding the last
+    pose while its root moves on by its last ground step."""
+    extra = max(0, n - len(poses))
+    held = np.repeat(poses[-1:], extra, axis=0)
+    held[:, :2] = poses[-1, :2] + np.arange(1, extra + 1)[:, None] * (poses[-1, :2] - poses[-2, :2])
+    return np.concatenate([poses, held])[:n]
 
 
 def make_controller_env(cfg, lib: dict, seed: int):
