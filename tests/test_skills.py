@@ -485,3 +485,18 @@ def test_demo_runs_every_step_on_the_shipped_default(tmp_path, capsys):
     assert len(frags["fragments"]) == 61
     assert (tmp_path / "run_rollout.mp4").stat().st_size > 1000
     assert "hvc app" in out
+
+
+def test_transition_graph_file_on_a_base_graph(tmp_path):
+    """'base' takes another graph file (relative path) and puts this file's fields in place of its own."""
+    shipped = load_transitions(DEFAULT_TRANSITIONS)
+    xf = load_transitions("hvc_core/data/graphs/crossfade.json")
+    assert xf["seam"] == "crossfade" and xf["cuts"] == shipped["cuts"] and xf["transitions"] == shipped["transitions"]
+    stops = load_transitions("hvc_core/data/graphs/crossfade_stop_heavy.json")
+    assert stops["seam"] == "crossfade" and stops["transitions"]["run"]["stand"] == 3
+    (tmp_path / "self.json").write_text(json.dumps({"base": "self.json"}))
+    with pytest.raises(ValueError, match="field 'base' names the file itself"):
+        load_transitions(tmp_path / "self.json")
+    (tmp_path / "missing.json").write_text(json.dumps({"base": "nothing.json"}))
+    with pytest.raises(FileNotFoundError, match="nothing.json"):
+        load_transitions(tmp_path / "missing.json")

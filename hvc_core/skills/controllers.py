@@ -104,8 +104,15 @@ class SteerableEnv(TrackingEnv):
 
 
 def load_transitions(path: str | Path) -> dict:
-    """Read and check a transition-graph file: behaviours → clip ids, and transition weights."""
+    """Read and check a transition-graph file: behaviours → clip ids, and transition weights.
+    A file with a 'base' field (a graph file's path, relative to this one) is that graph with
+    this file's other top-level fields put in place of its own."""
     g = read_json(path, "transition-graph file")
+    if "base" in g:
+        base = Path(path).parent / str(g.pop("base"))
+        if base.resolve() == Path(path).resolve():
+            raise ValueError(f"{path}: field 'base' names the file itself")
+        g = {**load_transitions(base), **g}
     for key in ("behaviours", "transitions"):
         if key not in g:
             raise ValueError(f"{path}: missing field {key!r}")
