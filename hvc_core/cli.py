@@ -217,6 +217,33 @@ def cmd_train_ll(args) -> int:
     return 0
 
 
+def cmd_refine_ll(args) -> int:
+    import dataclasses
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.refine import RefineConfig, SkillRefiner
+
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(RefineConfig)
+             if getattr(args, f.name, None) is not None}
+    if args.resume and (Path(args.run) / "config.json").is_file():  # the run's own config, budget as given
+        saved = json.loads((Path(args.run) / "config.json").read_text()).get("refine", {})
+        given = {**saved, **given}
+    try:
+        refiner = SkillRefiner(args.source, args.run, RefineConfig(**given), resume=args.resume,
+                               eval_episodes=args.eval_episodes, progress=not args.json)
+    except (CheckpointError, KeyError, FileNotFoundError, ValueError) as e:
+        raise CliError(str(e).strip('"')) from None
+    try:
+        res = refiner.refine()
+    finally:
+        refiner.close()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"run {args.run}: iteration {res.get('iteration')}, fraction_tracked {res['fraction_tracked']:.3f}, "
+              f"mean_reward {res['mean_reward']:.3f}")
+    return 0
+
+
 def cmd_eval_ll(args) -> int:
     from hvc_core.runs.checkpoint import CheckpointError, resolve_checkpoint
     from hvc_core.skills.tracker import evaluate, load_policy, make_env
@@ -462,6 +489,22 @@ def build_parser() -> argparse.ArgumentParser:
     tll.add_argument("--seed", type=int, default=0)
     tll.add_argument("--json", action="store_true")
     tll.set_defaults(func=cmd_train_ll)
+    rll = sub.add_parser("refine-ll", help="refine a skill by DAgger from a one-step search over its actions "
+                                          "(a stage after RL, not the paper's method)")
+    rll.add_argument("source", help="skill checkpoint or run folder to refine (e.g. hvc_core/data/skills/run.pt); "
+                                    "with --resume, the run's own")
+    rll.add_argument("--run", required=True, help="run folder for the refined skill, e.g. runs/refine-run")
+    rll.add_argument("--iterations", type=int, help="DAgger iterations in total (default 8)")
+    rll.add_argument("--steps-per-iteration", type=int, help="env steps driven and labelled per iteration (default 400)")
+    rll.add_argument("--search-iterations", type=int, help="L-BFGS-B iterations per labelled state (default 5)")
+    rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 300)")
+    rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
+    rll.add_argument("--driver-noise", type=float, help="noise on the policy's mean action while it drives (default 0.02)")
+    rll.add_argument("--seed", type=int)
+    rll.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes evaluated per iteration")
+    rll.add_argument("--resume", action="store_true", help="continue after the run's last complete iteration")
+    rll.add_argument("--json", action="store_true")
+    rll.set_defaults(func=cmd_refine_ll)
     ell = sub.add_parser("eval-ll", help="evaluate a skill on held-out start times")
     ell.add_argument("target", nargs="?", help="run folder or checkpoint file")
     ell.add_argument("--zoo", action="store_true", help="evaluate every shipped skill")

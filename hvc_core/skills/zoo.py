@@ -27,7 +27,7 @@ def export_skill(run_or_checkpoint: str | Path, name: str, out_dir: Path = ZOO_D
     data = load_checkpoint(src)
     small = {"format": FORMAT, "config_json": data["config_json"], "obs_size": data["obs_size"],
              "action_size": data["action_size"], "learner_steps": data["learner_steps"],
-             "counters": data["counters"], "learner": {"policy": data["learner"]["policy"], "q": data["learner"]["q"]},
+             "counters": data["counters"], "learner": {k: data["learner"][k] for k in ("policy", "q") if k in data["learner"]},
              "source_run": str(Path(run_or_checkpoint).name)}
     path = Path(out_dir) / f"{name}.pt"
     with atomic_path(path) as tmp:

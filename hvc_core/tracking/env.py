@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 
 from hvc_core.mocap.clip import Clip, ReferencePoser
@@ -95,6 +96,7 @@ class TrackingEnv:
         self.ref: EpisodeReference | None = None
         self._obs = np.empty(self.observation_size, np.float32)
         self.start_frames = np.arange(self.num_start_frames) if start_frames is None else np.asarray(start_frames)
+        self._saved = None  # scratch MjData of `peek`
 
     # --- the episode's reference -----------------------------------------------------------
     @property
@@ -190,6 +192,20 @@ class TrackingEnv:
         self.ref = self.episode_reference(frame)
         self.sim.set_state(qpos, qvel)
         return self.observation()
+
+    def peek(self, action: np.ndarray) -> StepResult:
+        """What `step(action)` would give from the current state, leaving the env as it was
+        (for searches over actions; the whole simulator state is copied and put back)."""
+        m, d = self.sim.model, self.sim.data
+        if self._saved is None:
+            self._saved = mujoco.MjData(m)
+        mujoco.mj_copyData(self._saved, m, d)
+        frame = self.frame
+        try:
+            return self.step(action)
+        finally:
+            mujoco.mj_copyData(d, m, self._saved)
+            self.frame = frame
 
     def step(self, action: np.ndarray) -> StepResult:
         self.sim.step(np.clip(action, -1.0, 1.0))

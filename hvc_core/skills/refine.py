@@ -1,0 +1,224 @@
+"""Refining a trained skill by DAgger from a one-step search over its actions.
+
+Not part of the paper's method: a stage after its RL (SPEC §4), for skills whose reward per
+step stays below target. From any state the simulator can be copied, so the action that
+maximises the *next* step's tracking reward can be searched for directly: L-BFGS-B over the
+normalised target pose, started at the policy's own action, with finite-difference
+gradients (`OneStepSearch`). Driving with that search in the loop scores far above the policy
+alone (the search only ever keeps an action that beats the policy's on that step). The search is
+then distilled into the policy by DAgger (Ross et al., 2011): the policy drives (its mean
+action plus a little noise), every state it visits is labelled with the searched action,
+and the policy regresses onto all labels so far, a few hundred small Adam steps per
+iteration so that it moves in small steps from what RL gave it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+
+from hvc_core.io import write_json_atomic
+from hvc_core.runs.metrics import MetricsWriter
+from hvc_core.skills.networks import GaussianPolicy
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    iterations: int = 8
+    steps_per_iteration: int = 400  # env steps driven (and labelled) per iteration
+    search_iterations: int = 5  # L-BFGS-B iterations of the one-step search, per state
+    fd_step: float = 1e-4  # finite-difference step of the search's gradient
+    driver_noise: float = 0.02  # Gaussian noise on the policy's mean action while it drives
+    updates_per_iteration: int = 300  # regression minibatches on the aggregate, per iteration
+    batch_size: int = 128
+    lr: float = 1e-4
+    seed: int = 0
+
+
+class OneStepSearch:
+    """The expert: from the env's current state, the action (in [−1, 1]) that maximises the
+    tracking reward of the next control step, searched from the policy's mean action; the
+    policy's action when no better one is found. Counts the simulated steps it spends."""
+
+    def __init__(self, env, policy: GaussianPolicy, cfg: RefineConfig):
+        self.env, self.policy, self.cfg = env, policy, cfg
+        self.sim_steps = 0
+        self.last_gain = 0.0  # reward of the searched action minus the policy's, last call
+
+    def _reward(self, action: np.ndarray) -> float:
+        self.sim_steps += 1
+        res = self.env.peek(action.astype(np.float32))
+        return res.reward if not res.terminated else res.reward - 1.0  # a fall is never "better"
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a0 = self.policy(torch.as_tensor(obs)).numpy().astype(np.float64)
+        r0 = self._reward(a0)
+        res = minimize(lambda a: -self._reward(a), a0, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(a0),
+                       options={"maxiter": self.cfg.search_iterations, "eps": self.cfg.fd_step})
+        better = -res.fun > r0
+        self.last_gain = float(-res.fun - r0) if better else 0.0
+        return (res.x if better else a0).astype(np.float32)
+
+
+def regress(policy: GaussianPolicy, opt: torch.optim.Optimizer, obs: np.ndarray, act: np.ndarray,
+            updates: int, batch_size: int, gen: torch.Generator) -> float:
+    """Minibatch least squares of the policy mean onto labelled actions (the log-likelihood of
+    a fixed-σ Gaussian, up to scale); returns the last minibatch's mean squared error per state."""
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    a = torch.as_tensor(act, dtype=torch.float32).clamp(-0.999, 0.999)
+    loss = torch.tensor(0.0)
+    for _ in range(updates):
+        idx = torch.randint(len(o), (min(batch_size, len(o)),), generator=gen)
+        loss = ((policy(o[idx]) - a[idx]) ** 2).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.item())
+
+
+def collect(policy: GaussianPolicy, env, expert: OneStepSearch, steps: int, noise: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
+    """One DAgger iteration's data: the policy drives for `steps` env steps (whole episodes,
+    the last one cut at the budget), every visited state labelled by the search. Also the
+    driver's fraction tracked and reward, and the labels' mean one-step reward gain."""
+    obs_list, act_list, fracs, rewards, gains = [], [], [], [], []
+    n = 0
+    while n < steps:
+        obs = env.reset(start_frame=int(rng.choice(env.start_frames)))
+        budget, k = env.episode_budget, 0
+        while n < steps:
+            obs_list.append(obs)
+            act_list.append(expert(obs))
+            gains.append(expert.last_gain)
+            with torch.no_grad():
+                a = policy(torch.as_tensor(obs)).numpy()
+            res = env.step(a + noise * rng.standard_normal(a.shape).astype(np.float32))
+            obs, n, k = res.observation, n + 1, k + 1
+            rewards.append(res.reward)
+            if res.done:
+                break
+        fracs.append(min(1.0, k / max(budget, 1)))
+    stats = {"driver_fraction_tracked": float(np.mean(fracs)), "driver_reward": float(np.mean(rewards)),
+             "label_reward_gain": float(np.mean(gains))}
+    return np.asarray(obs_list, np.float32), np.asarray(act_list, np.float32), stats
+
+
+class SkillRefiner:
+    """`hvc refine-ll`: refine a skill checkpoint into a run folder (config.json, eval.jsonl
+    with one held-out evaluation per iteration, the source's as iteration 0, and one
+    checkpoint per iteration carrying the aggregate so far); `--resume` continues after the
+    last complete iteration. Checkpoints keep the skill's own config, so `eval-ll`,
+    `zoo export` and `fragments build` take them like any skill's."""
+
+    def __init__(self, source: str | Path, run_dir: str | Path, cfg: RefineConfig, resume: bool = False,
+                 eval_episodes: int = 10, progress: bool = True):
+        from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint
+        from hvc_core.skills.tracker import load_policy, make_env
+
+        self.cfg, self.run_dir, self.progress, self.eval_episodes = cfg, Path(run_dir), progress, eval_episodes
+        existing = latest_checkpoint(self.run_dir) if resume else None
+        if not resume and (self.run_dir / "checkpoints").exists() and any((self.run_dir / "checkpoints").iterdir()):
+            raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
+        if existing is not None:
+            saved = json.loads((self.run_dir / "config.json").read_text())
+            diffs = sorted(k for k in set(saved["refine"]) | set(dataclasses.asdict(cfg))
+                           if k != "iterations" and saved["refine"].get(k) != dataclasses.asdict(cfg).get(k))
+            if diffs:
+                raise CheckpointError(f"{existing[0]}: refine config differs from the run's in {diffs}; "
+                                      "resume with the same config")
+            source = saved["source"]
+        self.source_path = resolve_checkpoint(source)
+        src = load_checkpoint(self.source_path)
+        self.policy, self.skill_cfg = load_policy(self.source_path)
+        self.policy.requires_grad_(True)
+        self.critic = src["learner"].get("q")
+        self.obs_size, self.action_size = int(src["obs_size"]), int(src["action_size"])
+        self.env = make_env(self.skill_cfg, "train", seed=cfg.seed + 3)
+        self.eval_env = make_env(self.skill_cfg, "eval", seed=cfg.seed + 999)
+        self.expert = OneStepSearch(self.env, self.policy, cfg)
+        self.opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
+        self.counters = {k: (float(v) if k == "wall_seconds" else int(v)) for k, v in src["counters"].items()}
+        self.counters.update(iteration=0, search_env_steps=0)
+        self.learner_steps = int(src.get("learner_steps", 0))
+        self.obs = np.zeros((0, self.obs_size), np.float32)
+        self.act = np.zeros((0, self.action_size), np.float32)
+        self.history: list[dict] = []
+        if existing is not None:
+            data = existing[1]
+            self.policy.load_state_dict(data["learner"]["policy"])
+            self.opt.load_state_dict(data["refine"]["optimizer"])
+            self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
+            self.learner_steps = int(data["learner_steps"])
+            self.obs, self.act = data["refine"]["obs"].numpy(), data["refine"]["act"].numpy()
+            self.history = list(data["refine"]["history"])
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.run_dir / "config.json", {"kind": "refine", **self.skill_cfg,
+                                                         "source": str(source), "refine": dataclasses.asdict(cfg)})
+        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+
+    def _say(self, msg: str) -> None:
+        if self.progress:
+            print(msg, file=sys.stderr, flush=True)
+
+    def evaluate(self) -> dict:
+        from hvc_core.skills.tracker import evaluate
+        with torch.no_grad():
+            res = evaluate(self.policy, self.eval_env, self.eval_episodes)
+        row = {"learner_steps": self.learner_steps, "env_steps": self.counters["env_steps"],
+               "iteration": self.counters["iteration"], **res}
+        self.evals.write(row)
+        return row
+
+    def checkpoint(self) -> Path:
+        from hvc_core.runs.checkpoint import save_checkpoint
+        learner = {"policy": self.policy.state_dict(), **({"q": self.critic} if self.critic is not None else {})}
+        payload = {"learner": learner, "counters": dict(self.counters), "obs_size": self.obs_size,
+                   "action_size": self.action_size, "learner_steps": self.learner_steps,
+                   "refine": {"obs": torch.from_numpy(self.obs), "act": torch.from_numpy(self.act),
+                              "optimizer": self.opt.state_dict(), "history": self.history}}
+        return save_checkpoint(self.run_dir, self.learner_steps, payload, self.skill_cfg, keep=self.cfg.iterations + 1)
+
+    def refine(self) -> dict:
+        """Run the remaining iterations; returns the last held-out evaluation."""
+        torch.set_num_threads(1)
+        cfg = self.cfg
+        row = self.evaluate() if self.counters["iteration"] == 0 else None
+        if row is not None:
+            self._say(f"refine: source {self.source_path}: tracked {row['fraction_tracked']:.3f}, "
+                      f"reward {row['mean_reward']:.3f}")
+        while self.counters["iteration"] < cfg.iterations:
+            it = self.counters["iteration"]
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([cfg.seed, it])
+            gen = torch.Generator().manual_seed(cfg.seed * 1000 + it)
+            sims = self.expert.sim_steps
+            obs, act, stats = collect(self.policy, self.env, self.expert, cfg.steps_per_iteration,
+                                      cfg.driver_noise, rng)
+            self.obs, self.act = np.concatenate([self.obs, obs]), np.concatenate([self.act, act])
+            with torch.no_grad():  # how far the policy is from the labels before this iteration's fit
+                before = float(((self.policy(torch.as_tensor(self.obs)) - torch.as_tensor(self.act).clamp(-0.999, 0.999))
+                                ** 2).sum(-1).mean())
+            loss = regress(self.policy, self.opt, self.obs, self.act, cfg.updates_per_iteration, cfg.batch_size, gen)
+            self.learner_steps += cfg.updates_per_iteration * cfg.batch_size
+            self.counters["env_steps"] += len(obs)
+            self.counters["search_env_steps"] += self.expert.sim_steps - sims
+            self.counters["iteration"] = it + 1
+            self.counters["wall_seconds"] = self.counters.get("wall_seconds", 0.0) + time.perf_counter() - t0
+            self.history.append({"iteration": it + 1, "states": len(self.obs), "loss_before": before, "loss": loss,
+                                 **stats})
+            row = self.evaluate()
+            self.checkpoint()
+            self._say(f"refine: iteration {it + 1}/{cfg.iterations}: {len(self.obs)} states, label gain "
+                      f"{stats['label_reward_gain']:.3f}, loss {before:.4f} -> {loss:.4f}, held-out tracked {row['fraction_tracked']:.3f}, "
+                      f"reward {row['mean_reward']:.3f}")
+        return row if row is not None else self.history[-1]
+
+    def close(self) -> None:
+        self.evals.close()

@@ -1,0 +1,100 @@
+"""Refinement by DAgger from the one-step action search (hvc_core/skills/refine.py)."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hvc_core.cli import main
+from hvc_core.skills.networks import GaussianPolicy
+from hvc_core.skills.refine import OneStepSearch, RefineConfig, regress
+from hvc_core.skills.tracker import load_policy, make_env
+from hvc_core.skills.zoo import ZOO_DIR
+
+STAND = ZOO_DIR / "stand.pt"
+
+
+@pytest.fixture(scope="module")
+def stand():
+    policy, cfg = load_policy(STAND)
+    return policy, make_env(cfg, "train", seed=0)
+
+
+def test_peek_gives_the_step_and_leaves_the_env_as_it_was(stand):
+    _, env = stand
+    env.reset(start_frame=5)
+    a = np.random.default_rng(0).uniform(-0.3, 0.3, env.action_size).astype(np.float32)
+    env.step(a)  # mid-episode: warm-started solver, actuator state
+    before = env.observation()
+    qpos, frame = env.sim.data.qpos.copy(), env.frame
+    peeked = env.peek(a)
+    assert env.frame == frame
+    np.testing.assert_array_equal(env.sim.data.qpos, qpos)
+    np.testing.assert_array_equal(env.observation(), before)
+    stepped = env.step(a)
+    np.testing.assert_array_equal(peeked.observation, stepped.observation)
+    assert peeked.reward == stepped.reward and peeked.frame == stepped.frame
+
+
+def test_one_step_search_beats_the_policy_on_the_next_step(stand):
+    policy, env = stand
+    search = OneStepSearch(env, policy, RefineConfig(search_iterations=2))
+    obs = env.reset(start_frame=10)
+    gains = []
+    for _ in range(4):
+        a = search(obs)
+        with torch.no_grad():
+            a0 = policy(torch.as_tensor(obs)).numpy()
+        r, r0 = env.peek(a).reward, env.peek(a0).reward
+        assert np.all(np.abs(a) <= 1.0)
+        assert r >= r0 - 1e-9
+        assert r - r0 == pytest.approx(search.last_gain, abs=1e-9)
+        gains.append(r - r0)
+        obs = env.step(a0).observation
+    assert np.mean(gains) > 1e-3  # the search does find better actions, not only the policy's own
+    assert search.sim_steps > 4 * 57  # at least one finite-difference gradient (56 actions + 1) per state
+
+
+def test_regress_moves_the_policy_onto_its_labels():
+    torch.manual_seed(0)
+    policy = GaussianPolicy(6, 3, (16,))
+    obs = np.random.default_rng(0).normal(size=(64, 6)).astype(np.float32)
+    with torch.no_grad():
+        labels = (policy(torch.as_tensor(obs)) + 0.2).clamp(-0.99, 0.99).numpy()
+    def mse():
+        with torch.no_grad():
+            return float(((policy(torch.as_tensor(obs)) - torch.as_tensor(labels)) ** 2).sum(-1).mean())
+    start = mse()
+    assert start == pytest.approx(3 * 0.2 ** 2, rel=0.2)
+    regress(policy, torch.optim.Adam(policy.parameters(), lr=1e-2), obs, labels, 200, 32, torch.Generator().manual_seed(0))
+    assert mse() < 0.1 * start
+
+
+def test_refine_ll_writes_evaluations_and_checkpoints_and_resumes(tmp_path, capsys):
+    run = tmp_path / "refine-stand"
+    tiny = ["--steps-per-iteration", "12", "--search-iterations", "1", "--updates-per-iteration", "5",
+            "--eval-episodes", "1"]
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--iterations", "1", *tiny]) == 0
+    ckpts = sorted((run / "checkpoints").glob("ckpt_*.pt"))
+    assert len(ckpts) == 1
+    data = torch.load(ckpts[0], weights_only=True)
+    src = torch.load(STAND, weights_only=True)
+    assert data["refine"]["obs"].shape == (12, int(src["obs_size"]))
+    assert data["refine"]["act"].shape == (12, int(src["action_size"]))
+    assert data["counters"]["env_steps"] == src["counters"]["env_steps"] + 12
+    assert data["counters"]["search_env_steps"] >= 12 * 58
+    assert data["learner_steps"] == src["learner_steps"] + 5 * 128
+    assert json.loads(data["config_json"]) == json.loads(src["config_json"])  # still the skill's own config
+    # changing the search on resume is refused, with the key named
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
+                 "--lr", "0.5"]) == 2
+    assert "'lr'" in capsys.readouterr().err
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny]) == 0
+    rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
+    assert last["refine"]["obs"].shape[0] == 24 and len(last["refine"]["history"]) == 2
+    np.testing.assert_array_equal(last["refine"]["obs"][:12].numpy(), data["refine"]["obs"].numpy())
+    capsys.readouterr()
+    assert main(["eval-ll", str(run), "--episodes", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["clip"] == "77_02"
