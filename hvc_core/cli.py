@@ -278,6 +278,9 @@ def cmd_eval_ll(args) -> int:
                                "would mean other behaviours")
             cfg = {**cfg, "transitions": args.transitions}
         env = make_env(cfg, "eval", seed=args.seed)
+        if args.search_iterations:
+            from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
+            policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations)))
         res = evaluate(policy, env, args.episodes)
         rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
                      "controller": cfg["controller"], "checkpoint": str(path), **res})
@@ -511,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     ell.add_argument("--episodes", type=int, default=10)
     ell.add_argument("--transitions", help="switching controllers: evaluate on this transition-graph file "
                      "(same behaviours) instead of the run's own, e.g. the shipped one after training on another")
+    ell.add_argument("--search-iterations", type=int, default=0,
+                     help="drive with the one-step action search of refine-ll in the loop, this many L-BFGS-B "
+                          "iterations per step (slow: the score of refine-ll's expert, not of the policy alone)")
     ell.add_argument("--seed", type=int, default=0)
     ell.add_argument("--json", action="store_true")
     ell.set_defaults(func=cmd_eval_ll)

@@ -98,3 +98,12 @@ def test_refine_ll_writes_evaluations_and_checkpoints_and_resumes(tmp_path, caps
     capsys.readouterr()
     assert main(["eval-ll", str(run), "--episodes", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["clip"] == "77_02"
+
+
+def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
+    scores = {}
+    for k in ("0", "1"):
+        assert main(["eval-ll", str(STAND), "--episodes", "1", "--search-iterations", k, "--json"]) == 0
+        scores[k] = json.loads(capsys.readouterr().out)
+    assert scores["1"]["fraction_tracked"] == 1.0
+    assert scores["1"]["mean_reward"] > scores["0"]["mean_reward"] + 0.01

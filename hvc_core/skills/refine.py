@@ -67,6 +67,16 @@ class OneStepSearch:
         return (res.x if better else a0).astype(np.float32)
 
 
+class SearchDriver:
+    """The search as a policy for `evaluate`: what the expert scores when it drives itself."""
+
+    def __init__(self, search: OneStepSearch):
+        self.search = search
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.search(obs.numpy()))
+
+
 def regress(policy: GaussianPolicy, opt: torch.optim.Optimizer, obs: np.ndarray, act: np.ndarray,
             updates: int, batch_size: int, gen: torch.Generator) -> float:
     """Minibatch least squares of the policy mean onto labelled actions (the log-likelihood of
