@@ -26,12 +26,13 @@ def skill_summary(run_dir: str | Path) -> dict:
     cfg = json.loads((run_dir / "config.json").read_text())
     last = evals[-1] if evals else {}
     reached = steps_to_tracked(evals)
-    continued_from = cfg.get("init_from") or ""
+    refined = cfg.get("kind") == "refine"  # refine-ll: its source is the skill it refines
+    continued_from = (cfg.get("source") if refined else cfg.get("init_from")) or ""
     # A run continued from a policy that already tracked cannot say when that was reached.
     reached_before = bool(continued_from and evals and reached == int(evals[0]["env_steps"]))
-    return {"run": run_dir.name, "controller": cfg.get("controller"), "clip": cfg.get("clip") or "",
+    return {"run": run_dir.name, "refined": refined, "controller": cfg.get("controller"), "clip": cfg.get("clip") or "",
             "continued_from": continued_from, "reached_before": reached_before,
-            "env_steps": int(counters.get("env_steps", 0)), "wall_s": float(counters.get("wall_seconds", 0.0)),
+            "env_steps": int(counters.get("env_steps", 0)), "search_env_steps": int(counters.get("search_env_steps", 0)), "wall_s": float(counters.get("wall_seconds", 0.0)),
             "fraction_tracked": last.get("fraction_tracked"), "mean_reward": last.get("mean_reward"),
             "steps_to_tracked": None if reached_before else reached,
             "curve": [(int(e["env_steps"]), round(e["fraction_tracked"], 3), round(e["mean_reward"], 3)) for e in evals]}
@@ -52,7 +53,9 @@ def markdown_table(runs: list[str | Path], curve_points: int = 6) -> str:
         mr = "—" if r["mean_reward"] is None else f"{r['mean_reward']:.3f}"
         reached = ("in its source run" if r["reached_before"] else "not yet" if r["steps_to_tracked"] is None
                    else f"{r['steps_to_tracked']:,}")
-        name = r["run"] + (f" (from {Path(r['continued_from']).name})" if r["continued_from"] else "")
-        out.append(f"| {name} | {r['controller']} | {r['clip']} | {r['env_steps']:,} | {r['wall_s'] / 60:.0f} min "
+        how = "refined from" if r["refined"] else "from"
+        name = r["run"] + (f" ({how} {Path(r['continued_from']).name})" if r["continued_from"] else "")
+        steps = f"{r['env_steps']:,}" + (f" + {r['search_env_steps']:,} in searches" if r["search_env_steps"] else "")
+        out.append(f"| {name} | {r['controller']} | {r['clip']} | {steps} | {r['wall_s'] / 60:.0f} min "
                    f"| {ft} | {mr} | {reached} | {curve} |")
     return "\n".join(out)
