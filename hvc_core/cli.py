@@ -497,10 +497,10 @@ def build_parser() -> argparse.ArgumentParser:
     rll.add_argument("source", help="skill checkpoint or run folder to refine (e.g. hvc_core/data/skills/run.pt); "
                                     "with --resume, the run's own")
     rll.add_argument("--run", required=True, help="run folder for the refined skill, e.g. runs/refine-run")
-    rll.add_argument("--iterations", type=int, help="DAgger iterations in total (default 8)")
-    rll.add_argument("--steps-per-iteration", type=int, help="env steps driven and labelled per iteration (default 400)")
+    rll.add_argument("--iterations", type=int, help="DAgger iterations in total (default 12)")
+    rll.add_argument("--steps-per-iteration", type=int, help="env steps driven and labelled per iteration (default 800)")
     rll.add_argument("--search-iterations", type=int, help="L-BFGS-B iterations per labelled state (default 5)")
-    rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 300)")
+    rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 600)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
     rll.add_argument("--driver-noise", type=float, help="noise on the policy's mean action while it drives (default 0.02)")
     rll.add_argument("--seed", type=int)

@@ -30,12 +30,12 @@ from hvc_core.skills.networks import GaussianPolicy
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    iterations: int = 8
-    steps_per_iteration: int = 400  # env steps driven (and labelled) per iteration
+    iterations: int = 12
+    steps_per_iteration: int = 800  # env steps driven (and labelled) per iteration
     search_iterations: int = 5  # L-BFGS-B iterations of the one-step search, per state
     fd_step: float = 1e-4  # finite-difference step of the search's gradient
     driver_noise: float = 0.02  # Gaussian noise on the policy's mean action while it drives
-    updates_per_iteration: int = 300  # regression minibatches on the aggregate, per iteration
+    updates_per_iteration: int = 600  # regression minibatches on the aggregate, per iteration
     batch_size: int = 128
     lr: float = 1e-4
     seed: int = 0
