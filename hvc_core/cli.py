@@ -195,31 +195,35 @@ def train_config(args):
 
 
 def cmd_train_ll(args) -> int:
-    from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.tracker import SkillTrainer
 
     cfg = train_config(args)
+    return _run_to_end(lambda: SkillTrainer(cfg, args.run, resume=args.resume, serial=args.serial,
+                                            ray_address=args.ray_address, progress=not args.json),
+                       "train", args.json,
+                       lambda res: f"run {args.run}: env_steps {res['env_steps']}, learner_steps {res['learner_steps']}, "
+                                   f"fraction_tracked {res['fraction_tracked']:.3f}, mean_reward {res['mean_reward']:.3f}, "
+                                   f"{res['wall_seconds']:.0f} s")
+
+
+def _run_to_end(make, method: str, as_json: bool, summary) -> int:
+    """Build a trainer or refiner (its bad-input errors become one CLI error line), run it to
+    its end, close it, and print its result as JSON or as the one-line summary."""
+    from hvc_core.runs.checkpoint import CheckpointError
     try:
-        trainer = SkillTrainer(cfg, args.run, resume=args.resume, serial=args.serial, ray_address=args.ray_address,
-                               progress=not args.json)
-    except (CheckpointError, KeyError, FileNotFoundError) as e:
+        worker = make()
+    except (CheckpointError, KeyError, FileNotFoundError, ValueError) as e:
         raise CliError(str(e).strip('"')) from None
     try:
-        res = trainer.train()
+        res = getattr(worker, method)()
     finally:
-        trainer.close()
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        print(f"run {args.run}: env_steps {res['env_steps']}, learner_steps {res['learner_steps']}, "
-              f"fraction_tracked {res['fraction_tracked']:.3f}, mean_reward {res['mean_reward']:.3f}, "
-              f"{res['wall_seconds']:.0f} s")
+        worker.close()
+    print(json.dumps(res, indent=2) if as_json else summary(res))
     return 0
 
 
 def cmd_refine_ll(args) -> int:
     import dataclasses
-    from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.refine import RefineConfig, SkillRefiner
 
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(RefineConfig)
@@ -227,21 +231,11 @@ def cmd_refine_ll(args) -> int:
     if args.resume and (Path(args.run) / "config.json").is_file():  # the run's own config, budget as given
         saved = json.loads((Path(args.run) / "config.json").read_text()).get("refine", {})
         given = {**saved, **given}
-    try:
-        refiner = SkillRefiner(args.source, args.run, RefineConfig(**given), resume=args.resume,
-                               eval_episodes=args.eval_episodes, progress=not args.json)
-    except (CheckpointError, KeyError, FileNotFoundError, ValueError) as e:
-        raise CliError(str(e).strip('"')) from None
-    try:
-        res = refiner.refine()
-    finally:
-        refiner.close()
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        print(f"run {args.run}: iteration {res.get('iteration')}, fraction_tracked {res['fraction_tracked']:.3f}, "
-              f"mean_reward {res['mean_reward']:.3f}")
-    return 0
+    return _run_to_end(lambda: SkillRefiner(args.source, args.run, RefineConfig(**given), resume=args.resume,
+                                            eval_episodes=args.eval_episodes, progress=not args.json),
+                       "refine", args.json,
+                       lambda res: f"run {args.run}: iteration {res.get('iteration')}, "
+                                   f"fraction_tracked {res['fraction_tracked']:.3f}, mean_reward {res['mean_reward']:.3f}")
 
 
 def cmd_eval_ll(args) -> int:

@@ -98,6 +98,12 @@ def test_refine_ll_writes_evaluations_and_checkpoints_and_resumes(tmp_path, caps
     capsys.readouterr()
     assert main(["eval-ll", str(run), "--episodes", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["clip"] == "77_02"
+    from analyses.zoo import markdown_table
+    row = markdown_table([run]).splitlines()[-1]
+    searched = int(last["counters"]["search_env_steps"])
+    assert row.startswith("| refine-stand (refined from stand.pt) | clip | 77_02 |")
+    assert f"{int(last['counters']['env_steps']):,} + {searched:,} in searches" in row
+    assert "in its source run" in row
 
 
 def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
@@ -107,9 +113,3 @@ def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
         scores[k] = json.loads(capsys.readouterr().out)
     assert scores["1"]["fraction_tracked"] == 1.0
     assert scores["1"]["mean_reward"] > scores["0"]["mean_reward"] + 0.01
-    from analyses.zoo import markdown_table
-    row = markdown_table([run]).splitlines()[-1]
-    searched = int(last["counters"]["search_env_steps"])
-    assert row.startswith("| refine-stand (refined from stand.pt) | clip | 77_02 |")
-    assert f"{int(last['counters']['env_steps']):,} + {searched:,} in searches" in row
-    assert "in its source run" in row
