@@ -85,15 +85,19 @@ def test_refine_ll_writes_evaluations_and_checkpoints_and_resumes(tmp_path, caps
     assert data["counters"]["search_env_steps"] >= 12 * 58
     assert data["learner_steps"] == src["learner_steps"] + 5 * 128
     assert json.loads(data["config_json"]) == json.loads(src["config_json"])  # still the skill's own config
-    # changing the search on resume is refused, with the key named
+    # changing how states are visited or labelled on resume is refused, with the key named
     assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
-                 "--lr", "0.5"]) == 2
-    assert "'lr'" in capsys.readouterr().err
-    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny]) == 0
+                 "--driver-noise", "0.5"]) == 2
+    assert "'driver_noise'" in capsys.readouterr().err
+    # the fit may change (recorded per iteration)
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
+                 "--batch-size", "64"]) == 0
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [0, 1, 2]
     last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
     assert last["refine"]["obs"].shape[0] == 24 and len(last["refine"]["history"]) == 2
+    assert [h["batch_size"] for h in last["refine"]["history"]] == [128, 64]
+    assert last["learner_steps"] == data["learner_steps"] + 5 * 64
     np.testing.assert_array_equal(last["refine"]["obs"][:12].numpy(), data["refine"]["obs"].numpy())
     capsys.readouterr()
     assert main(["eval-ll", str(run), "--episodes", "1", "--json"]) == 0

@@ -41,6 +41,11 @@ class RefineConfig:
     seed: int = 0
 
 
+# What may change on --resume: the budget and how hard the policy is fitted to the labels,
+# not how states are visited and labelled (every iteration records the fit it used).
+RESUMABLE_CHANGES = {"iterations", "updates_per_iteration", "batch_size", "lr"}
+
+
 class OneStepSearch:
     """The expert: from the env's current state, the action (in [−1, 1]) that maximises the
     tracking reward of the next control step, searched from the policy's mean action; the
@@ -139,7 +144,7 @@ class SkillRefiner:
         if existing is not None:
             saved = json.loads((self.run_dir / "config.json").read_text())
             diffs = sorted(k for k in set(saved["refine"]) | set(dataclasses.asdict(cfg))
-                           if k != "iterations" and saved["refine"].get(k) != dataclasses.asdict(cfg).get(k))
+                           if k not in RESUMABLE_CHANGES and saved["refine"].get(k) != dataclasses.asdict(cfg).get(k))
             if diffs:
                 raise CheckpointError(f"{existing[0]}: refine config differs from the run's in {diffs}; "
                                       "resume with the same config")
@@ -164,6 +169,8 @@ class SkillRefiner:
             data = existing[1]
             self.policy.load_state_dict(data["learner"]["policy"])
             self.opt.load_state_dict(data["refine"]["optimizer"])
+            for group in self.opt.param_groups:
+                group["lr"] = cfg.lr
             self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
             self.learner_steps = int(data["learner_steps"])
             self.obs, self.act = data["refine"]["obs"].numpy(), data["refine"]["act"].numpy()
@@ -222,6 +229,7 @@ class SkillRefiner:
             self.counters["iteration"] = it + 1
             self.counters["wall_seconds"] = self.counters.get("wall_seconds", 0.0) + time.perf_counter() - t0
             self.history.append({"iteration": it + 1, "states": len(self.obs), "loss_before": before, "loss": loss,
+                                 "updates": cfg.updates_per_iteration, "batch_size": cfg.batch_size, "lr": cfg.lr,
                                  **stats})
             row = self.evaluate()
             self.checkpoint()
