@@ -4,11 +4,12 @@ Not part of the paper's method: a stage after its RL (SPEC §4), for skills whos
 step stays below target. From any state the simulator can be copied, so the action that
 maximises the *next* step's tracking reward can be searched for directly: L-BFGS-B over the
 normalised target pose, started at the policy's own action, with finite-difference
-gradients (`OneStepSearch`). Driving with that search in the loop scores far above the policy
-alone (the search only ever keeps an action that beats the policy's on that step). The search is
+gradients (`OneStepSearch`). Driving with that search in the loop scored about 0.1 reward
+per step above the RL turns alone (README; the search only keeps an action that beats the
+policy's on that step). The search is
 then distilled into the policy by DAgger (Ross et al., 2011): the policy drives (its mean
 action plus a little noise), every state it visits is labelled with the searched action,
-and the policy regresses onto all labels so far, a few hundred small Adam steps per
+and the policy regresses onto all labels so far, hundreds of small Adam steps per
 iteration so that it moves in small steps from what RL gave it.
 """
 from __future__ import annotations
