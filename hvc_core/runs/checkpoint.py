@@ -58,6 +58,11 @@ def load_checkpoint(path: str | Path) -> dict:
     return data
 
 
+def read_counters(counters: dict) -> dict:
+    """A checkpoint's counters as Python numbers: wall time in seconds (float), the rest ints."""
+    return {k: (float(v) if k == "wall_seconds" else int(v)) for k, v in counters.items()}
+
+
 def latest_checkpoint(run_dir: str | Path) -> tuple[Path, dict] | None:
     """The newest checkpoint that loads (older ones are tried if a newer one is damaged)."""
     errors = []

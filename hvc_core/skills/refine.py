@@ -83,16 +83,22 @@ class SearchDriver:
         return torch.as_tensor(self.search(obs.numpy()))
 
 
+def label_error(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Mean over states of the squared distance, summed over actions, from the policy mean to
+    the labels (clamped inside tanh's range, as the regression sees them)."""
+    return ((policy(obs) - act.clamp(-0.999, 0.999)) ** 2).sum(-1).mean()
+
+
 def regress(policy: GaussianPolicy, opt: torch.optim.Optimizer, obs: np.ndarray, act: np.ndarray,
             updates: int, batch_size: int, gen: torch.Generator) -> float:
     """Minibatch least squares of the policy mean onto labelled actions (the log-likelihood of
     a fixed-σ Gaussian, up to scale); returns the last minibatch's mean squared error per state."""
     o = torch.as_tensor(obs, dtype=torch.float32)
-    a = torch.as_tensor(act, dtype=torch.float32).clamp(-0.999, 0.999)
+    a = torch.as_tensor(act, dtype=torch.float32)
     loss = torch.tensor(0.0)
     for _ in range(updates):
         idx = torch.randint(len(o), (min(batch_size, len(o)),), generator=gen)
-        loss = ((policy(o[idx]) - a[idx]) ** 2).sum(-1).mean()
+        loss = label_error(policy, o[idx], a[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -135,8 +141,9 @@ class SkillRefiner:
 
     def __init__(self, source: str | Path, run_dir: str | Path, cfg: RefineConfig, resume: bool = False,
                  eval_episodes: int = 10, progress: bool = True):
-        from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint
-        from hvc_core.skills.tracker import load_policy, make_env
+        from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
+                                             resolve_checkpoint)
+        from hvc_core.skills.tracker import config_differences, make_env, policy_from_checkpoint
 
         self.cfg, self.run_dir, self.progress, self.eval_episodes = cfg, Path(run_dir), progress, eval_episodes
         existing = latest_checkpoint(self.run_dir) if resume else None
@@ -144,15 +151,15 @@ class SkillRefiner:
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:
             saved = json.loads((self.run_dir / "config.json").read_text())
-            diffs = sorted(k for k in set(saved["refine"]) | set(dataclasses.asdict(cfg))
-                           if k not in RESUMABLE_CHANGES and saved["refine"].get(k) != dataclasses.asdict(cfg).get(k))
+            diffs = [k for k in config_differences(saved["refine"], dataclasses.asdict(cfg))
+                     if k not in RESUMABLE_CHANGES]
             if diffs:
                 raise CheckpointError(f"{existing[0]}: refine config differs from the run's in {diffs}; "
                                       "resume with the same config")
             source = saved["source"]
         self.source_path = resolve_checkpoint(source)
         src = load_checkpoint(self.source_path)
-        self.policy, self.skill_cfg = load_policy(self.source_path)
+        self.policy, self.skill_cfg = policy_from_checkpoint(src, self.source_path)
         self.policy.requires_grad_(True)
         self.critic = src["learner"].get("q")
         self.obs_size, self.action_size = int(src["obs_size"]), int(src["action_size"])
@@ -160,7 +167,7 @@ class SkillRefiner:
         self.eval_env = make_env(self.skill_cfg, "eval", seed=cfg.seed + 999)
         self.expert = OneStepSearch(self.env, self.policy, cfg)
         self.opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
-        self.counters = {k: (float(v) if k == "wall_seconds" else int(v)) for k, v in src["counters"].items()}
+        self.counters = read_counters(src["counters"])
         self.counters.update(iteration=0, search_env_steps=0)
         self.learner_steps = int(src.get("learner_steps", 0))
         self.obs = np.zeros((0, self.obs_size), np.float32)
@@ -172,7 +179,7 @@ class SkillRefiner:
             self.opt.load_state_dict(data["refine"]["optimizer"])
             for group in self.opt.param_groups:
                 group["lr"] = cfg.lr
-            self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
+            self.counters.update(read_counters(data["counters"]))
             self.learner_steps = int(data["learner_steps"])
             self.obs, self.act = data["refine"]["obs"].numpy(), data["refine"]["act"].numpy()
             self.history = list(data["refine"]["history"])
@@ -221,8 +228,7 @@ class SkillRefiner:
                                       cfg.driver_noise, rng)
             self.obs, self.act = np.concatenate([self.obs, obs]), np.concatenate([self.act, act])
             with torch.no_grad():  # how far the policy is from the labels before this iteration's fit
-                before = float(((self.policy(torch.as_tensor(self.obs)) - torch.as_tensor(self.act).clamp(-0.999, 0.999))
-                                ** 2).sum(-1).mean())
+                before = float(label_error(self.policy, torch.as_tensor(self.obs), torch.as_tensor(self.act)))
             loss = regress(self.policy, self.opt, self.obs, self.act, cfg.updates_per_iteration, cfg.batch_size, gen)
             self.learner_steps += cfg.updates_per_iteration * cfg.batch_size
             self.counters["env_steps"] += len(obs)

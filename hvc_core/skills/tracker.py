@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from hvc_core.io import write_json_atomic
-from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint,
-                                     save_checkpoint)
+from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
+                                     resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import MetricsWriter
 from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
@@ -247,7 +247,7 @@ class SkillTrainer:
         if existing is not None:
             data = existing[1]
             self.learner.load_state(data["learner"])
-            self.counters.update({k: (float(v) if k == "wall_seconds" else int(v)) for k, v in data["counters"].items()})
+            self.counters.update(read_counters(data["counters"]))
             replay_state = data.get("replay")
         elif init_source is not None:
             self._start_from_policy(init_source)
@@ -444,7 +444,11 @@ class SkillTrainer:
 
 def load_policy(checkpoint_path: str | Path) -> tuple[GaussianPolicy, dict]:
     """Rebuild a skill's policy from a checkpoint alone (config JSON + weights)."""
-    data = load_checkpoint(checkpoint_path)
+    return policy_from_checkpoint(load_checkpoint(checkpoint_path), checkpoint_path)
+
+
+def policy_from_checkpoint(data: dict, checkpoint_path: str | Path) -> tuple[GaussianPolicy, dict]:
+    """The policy (frozen) and config of an already loaded checkpoint; errors name its file."""
     cfg = data["config"]
     policy = make_policy(cfg, int(data["obs_size"]), int(data["action_size"]))
     try:
