@@ -232,7 +232,9 @@ def cmd_refine_ll(args) -> int:
         saved = json.loads((Path(args.run) / "config.json").read_text()).get("refine", {})
         given = {**saved, **given}
     return _run_to_end(lambda: SkillRefiner(args.source, args.run, RefineConfig(**given), resume=args.resume,
-                                            eval_episodes=args.eval_episodes, progress=not args.json),
+                                            eval_episodes=args.eval_episodes, progress=not args.json,
+                                            serial=True if args.serial else None,
+                                            ray_address=args.ray_address),
                        "refine", args.json,
                        lambda res: f"run {args.run}: iteration {res.get('iteration')}, "
                                    f"fraction_tracked {res['fraction_tracked']:.3f}, mean_reward {res['mean_reward']:.3f}")
@@ -424,6 +426,13 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_bench_refine(args) -> int:
+    from hvc_core.bench.refine_bench import bench_refine
+    _print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations),
+                  args.json)
+    return 0
+
+
 def cmd_bench_train(args) -> int:
     from hvc_core.bench.train_bench import bench_train
     _print_result(bench_train(ray_seconds=args.ray_seconds), args.json)
@@ -498,10 +507,14 @@ def build_parser() -> argparse.ArgumentParser:
     rll.add_argument("--batch-size", type=int, help="regression minibatch size (default 128)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
     rll.add_argument("--driver-noise", type=float, help="noise on the policy's mean action while it drives (default 0.02)")
+    rll.add_argument("--actors", type=int, help="labellers sharing each iteration's driving and labelling "
+                     "(default 1, in process; more run as Ray actors)")
+    rll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")
+    rll.add_argument("--serial", action="store_true", help="run every labeller in this process (tests, debugging)")
     rll.add_argument("--seed", type=int)
     rll.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes evaluated per iteration")
     rll.add_argument("--resume", action="store_true", help="continue after the run's last complete iteration "
-                     "(the budget and the fit, --updates-per-iteration, --batch-size, --lr, may change)")
+                     "(the budget, the fit, --updates-per-iteration, --batch-size, --lr, and --actors may change)")
     rll.add_argument("--json", action="store_true")
     rll.set_defaults(func=cmd_refine_ll)
     ell = sub.add_parser("eval-ll", help="evaluate a skill on held-out start times")
@@ -581,6 +594,13 @@ def build_parser() -> argparse.ArgumentParser:
     btr.add_argument("--ray-seconds", type=float, default=12.0, help="seconds per Ray throughput measurement")
     btr.add_argument("--json", action="store_true")
     btr.set_defaults(func=cmd_bench_train)
+    bref = bsub.add_parser("refine", help="refine-ll's labelled states/s in process and as 1 and 2 Ray labellers, "
+                                          "and its regression's labels/s")
+    bref.add_argument("--skill", default="run", help="shipped skill whose policy drives (default run)")
+    bref.add_argument("--states", type=int, default=40, help="labelled states per labeller per measurement")
+    bref.add_argument("--search-iterations", type=int, default=2, help="L-BFGS-B iterations per state")
+    bref.add_argument("--json", action="store_true")
+    bref.set_defaults(func=cmd_bench_refine)
     return p
 
 

@@ -97,7 +97,8 @@ def test_corrupt_library_is_refused(tmp_path, mocap_dir):
 
 
 @pytest.mark.parametrize("cmd", [[], ["mocap"], ["mocap", "import"], ["mocap", "list"], ["mocap", "show"],
-                                 ["bench"], ["bench", "env"], ["bench", "train"], ["demo"], ["train-ll"], ["eval-ll"],
+                                 ["bench"], ["bench", "env"], ["bench", "train"], ["bench", "refine"], ["demo"], ["train-ll"],
+                                 ["refine-ll"], ["eval-ll"],
                                  ["fragments"], ["fragments", "build"], ["fragments", "list"], ["app"], ["zoo"],
                                  ["zoo", "export"]])
 def test_help_on_every_subcommand(cmd):

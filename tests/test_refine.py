@@ -89,14 +89,15 @@ def test_refine_ll_writes_evaluations_and_checkpoints_and_resumes(tmp_path, caps
     assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
                  "--driver-noise", "0.5"]) == 2
     assert "'driver_noise'" in capsys.readouterr().err
-    # the fit may change (recorded per iteration)
+    # the fit and the labellers may change (recorded per iteration)
     assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
-                 "--batch-size", "64"]) == 0
+                 "--batch-size", "64", "--actors", "2", "--serial"]) == 0
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [0, 1, 2]
     last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
     assert last["refine"]["obs"].shape[0] == 24 and len(last["refine"]["history"]) == 2
     assert [h["batch_size"] for h in last["refine"]["history"]] == [128, 64]
+    assert [h["actors"] for h in last["refine"]["history"]] == [1, 2]
     assert last["learner_steps"] == data["learner_steps"] + 5 * 64
     np.testing.assert_array_equal(last["refine"]["obs"][:12].numpy(), data["refine"]["obs"].numpy())
     capsys.readouterr()
@@ -117,3 +118,49 @@ def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
         scores[k] = json.loads(capsys.readouterr().out)
     assert scores["1"]["fraction_tracked"] == 1.0
     assert scores["1"]["mean_reward"] > scores["0"]["mean_reward"] + 0.01
+
+
+def test_split_steps_shares_out_the_remainder_first():
+    from hvc_core.skills.refine import split_steps
+    assert split_steps(7, 3) == [3, 2, 2]
+    assert split_steps(800, 1) == [800]
+    assert split_steps(2, 4) == [1, 1, 0, 0]
+
+
+def test_labellers_on_ray_label_the_same_states_as_in_process():
+    """Two labellers as real Ray actors and the same two in process: same seeds, same states,
+    same labels, in labeller order; each labeller's states are its own (not copies)."""
+    from hvc_core.skills.refine import LabellerPool
+    policy, cfg = load_policy(STAND)
+    src = torch.load(STAND, weights_only=True)
+    rcfg = RefineConfig(search_iterations=1, actors=2, seed=4)
+    params = {k: v.clone() for k, v in policy.state_dict().items()}
+    out = {}
+    for serial in (True, False):
+        pool = LabellerPool(cfg, int(src["obs_size"]), int(src["action_size"]), rcfg, serial=serial)
+        try:
+            out[serial] = pool.label(params, 7, iteration=3)
+        finally:
+            pool.close()
+    local, remote = out[True], out[False]
+    assert local["obs"].shape == (7, int(src["obs_size"])) and local["act"].shape == (7, int(src["action_size"]))
+    np.testing.assert_array_equal(local["obs"], remote["obs"])
+    np.testing.assert_array_equal(local["act"], remote["act"])
+    assert local["stats"] == remote["stats"] and local["search_env_steps"] == remote["search_env_steps"]
+    assert local["search_env_steps"] >= 7 * 58
+    assert not np.array_equal(local["obs"][0], local["obs"][4])  # labeller 1 starts elsewhere
+    assert np.all(np.abs(local["act"]) <= 1.0)
+
+
+def test_bench_refine_json_keys():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "hvc_core", "bench", "refine", "--json", "--skill", "stand",
+                          "--states", "3", "--search-iterations", "1"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)
+    for k in ("labelled_states_per_s", "ray_1_labeller_states_per_s", "ray_2_labellers_states_per_s",
+              "scaling_2_over_1", "regression_labels_per_s"):
+        assert res[k] > 0, k
+    assert res["scaling_2_over_1"] == pytest.approx(res["ray_2_labellers_states_per_s"] / res["ray_1_labeller_states_per_s"])
+    assert res["search_env_steps_per_state"] >= 58  # the policy's action + one gradient of 56 + at least one trial

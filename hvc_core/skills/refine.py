@@ -11,6 +11,11 @@ then distilled into the policy by DAgger (Ross et al., 2011): the policy drives 
 action plus a little noise), every state it visits is labelled with the searched action,
 and the policy regresses onto all labels so far, hundreds of small Adam steps per
 iteration so that it moves in small steps from what RL gave it.
+
+Labelling (nearly all of the cost) is done by `Labeller`s, each with its own env, policy copy
+and search, that drive with the learner's latest parameters: one in process for
+`--actors 1`, otherwise Ray actors (a local Ray sized to the machine or a cluster by
+address), the same code either way; the learner only regresses.
 """
 from __future__ import annotations
 
@@ -39,12 +44,14 @@ class RefineConfig:
     updates_per_iteration: int = 600  # regression minibatches on the aggregate, per iteration
     batch_size: int = 128
     lr: float = 1e-4
+    actors: int = 1  # labellers, each driving steps_per_iteration / actors env steps per iteration
     seed: int = 0
 
 
-# What may change on --resume: the budget and how hard the policy is fitted to the labels,
-# not how states are visited and labelled (every iteration records the fit it used).
-RESUMABLE_CHANGES = {"iterations", "updates_per_iteration", "batch_size", "lr"}
+# What may change on --resume: the budget, how hard the policy is fitted to the labels and
+# how many labellers share the driving, not how states are labelled (every iteration records
+# the fit and the labellers it used).
+RESUMABLE_CHANGES = {"iterations", "updates_per_iteration", "batch_size", "lr", "actors"}
 
 
 class OneStepSearch:
@@ -132,6 +139,70 @@ def collect(policy: GaussianPolicy, env, expert: OneStepSearch, steps: int, nois
     return np.asarray(obs_list, np.float32), np.asarray(act_list, np.float32), stats
 
 
+class Labeller:
+    """A refinement actor: its own env (seeded by its index), a copy of the policy and the
+    one-step search over it. `collect` loads the learner's parameters, drives and labels."""
+
+    def __init__(self, skill_cfg: dict, obs_size: int, action_size: int, cfg: RefineConfig, index: int):
+        from hvc_core.skills.tracker import make_env, make_policy
+        torch.set_num_threads(1)
+        self.cfg, self.index = cfg, index
+        self.env = make_env(skill_cfg, "train", seed=cfg.seed + 3 + 1000 * index)
+        self.policy = make_policy(skill_cfg, obs_size, action_size)
+        self.policy.requires_grad_(False)
+        self.expert = OneStepSearch(self.env, self.policy, cfg)
+
+    def collect(self, params: dict, steps: int, iteration: int) -> dict:
+        """`steps` labelled states of DAgger iteration `iteration` (its noise seeded by both)."""
+        self.policy.load_state_dict(params)
+        seed = [self.cfg.seed, iteration] if self.index == 0 else [self.cfg.seed, iteration, self.index]
+        sims = self.expert.sim_steps
+        obs, act, stats = collect(self.policy, self.env, self.expert, steps, self.cfg.driver_noise,
+                                  np.random.default_rng(seed))
+        return {"obs": obs, "act": act, "stats": stats, "search_env_steps": self.expert.sim_steps - sims}
+
+
+def split_steps(steps: int, actors: int) -> list[int]:
+    """The iteration's env steps shared out over the labellers, the first ones taking the remainder."""
+    return [steps // actors + (i < steps % actors) for i in range(actors)]
+
+
+class LabellerPool:
+    """`actors` labellers, in process (`serial`; by default when there is one) or as Ray
+    actors; `label` hands each its share of an iteration and returns their states in labeller
+    order, so a seeded refinement labels the same states on either engine."""
+
+    def __init__(self, skill_cfg: dict, obs_size: int, action_size: int, cfg: RefineConfig,
+                 serial: bool | None = None, ray_address: str | None = None):
+        args = (skill_cfg, obs_size, action_size, cfg)
+        self.ray = None
+        if serial or (serial is None and cfg.actors == 1):
+            self.labellers = [Labeller(*args, i) for i in range(cfg.actors)]
+        else:
+            from hvc_core.training.system import init_ray
+            self.ray = init_ray(ray_address)
+            remote = self.ray.remote(num_cpus=1)(Labeller)
+            self.labellers = [remote.remote(*args, i) for i in range(cfg.actors)]
+
+    def label(self, params: dict, steps: int, iteration: int) -> dict:
+        """Drive and label `steps` states in all; their stats are per-state means over labellers."""
+        shares = split_steps(steps, len(self.labellers))
+        if self.ray is None:
+            parts = [lab.collect(params, n, iteration) for lab, n in zip(self.labellers, shares)]
+        else:
+            ref = self.ray.put(params)
+            parts = self.ray.get([lab.collect.remote(ref, n, iteration) for lab, n in zip(self.labellers, shares)])
+        weights = np.asarray([len(p["obs"]) for p in parts], np.float64)
+        stats = {k: float(np.average([p["stats"][k] for p in parts], weights=weights)) for k in parts[0]["stats"]}
+        return {"obs": np.concatenate([p["obs"] for p in parts]), "act": np.concatenate([p["act"] for p in parts]),
+                "stats": stats, "search_env_steps": int(sum(p["search_env_steps"] for p in parts))}
+
+    def close(self) -> None:
+        if self.ray is not None:
+            for lab in self.labellers:
+                self.ray.kill(lab)
+
+
 class SkillRefiner:
     """`hvc refine-ll`: refine a skill checkpoint into a run folder (config.json, eval.jsonl
     with one held-out evaluation per iteration, the source's as iteration 0, and one
@@ -140,7 +211,8 @@ class SkillRefiner:
     `zoo export` and `fragments build` take them like any skill's."""
 
     def __init__(self, source: str | Path, run_dir: str | Path, cfg: RefineConfig, resume: bool = False,
-                 eval_episodes: int = 10, progress: bool = True):
+                 eval_episodes: int = 10, progress: bool = True, serial: bool | None = None,
+                 ray_address: str | None = None):
         from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
                                              resolve_checkpoint)
         from hvc_core.skills.tracker import config_differences, make_env, policy_from_checkpoint
@@ -163,9 +235,7 @@ class SkillRefiner:
         self.policy.requires_grad_(True)
         self.critic = src["learner"].get("q")
         self.obs_size, self.action_size = int(src["obs_size"]), int(src["action_size"])
-        self.env = make_env(self.skill_cfg, "train", seed=cfg.seed + 3)
         self.eval_env = make_env(self.skill_cfg, "eval", seed=cfg.seed + 999)
-        self.expert = OneStepSearch(self.env, self.policy, cfg)
         self.opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
         self.counters = read_counters(src["counters"])
         self.counters.update(iteration=0, search_env_steps=0)
@@ -187,6 +257,7 @@ class SkillRefiner:
         write_json_atomic(self.run_dir / "config.json", {"kind": "refine", **self.skill_cfg,
                                                          "source": str(source), "refine": dataclasses.asdict(cfg)})
         self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+        self.labellers = LabellerPool(self.skill_cfg, self.obs_size, self.action_size, cfg, serial, ray_address)
 
     def _say(self, msg: str) -> None:
         if self.progress:
@@ -221,23 +292,22 @@ class SkillRefiner:
         while self.counters["iteration"] < cfg.iterations:
             it = self.counters["iteration"]
             t0 = time.perf_counter()
-            rng = np.random.default_rng([cfg.seed, it])
             gen = torch.Generator().manual_seed(cfg.seed * 1000 + it)
-            sims = self.expert.sim_steps
-            obs, act, stats = collect(self.policy, self.env, self.expert, cfg.steps_per_iteration,
-                                      cfg.driver_noise, rng)
+            params = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            labelled = self.labellers.label(params, cfg.steps_per_iteration, it)
+            obs, act, stats = labelled["obs"], labelled["act"], labelled["stats"]
             self.obs, self.act = np.concatenate([self.obs, obs]), np.concatenate([self.act, act])
             with torch.no_grad():  # how far the policy is from the labels before this iteration's fit
                 before = float(label_error(self.policy, torch.as_tensor(self.obs), torch.as_tensor(self.act)))
             loss = regress(self.policy, self.opt, self.obs, self.act, cfg.updates_per_iteration, cfg.batch_size, gen)
             self.learner_steps += cfg.updates_per_iteration * cfg.batch_size
             self.counters["env_steps"] += len(obs)
-            self.counters["search_env_steps"] += self.expert.sim_steps - sims
+            self.counters["search_env_steps"] += labelled["search_env_steps"]
             self.counters["iteration"] = it + 1
             self.counters["wall_seconds"] = self.counters.get("wall_seconds", 0.0) + time.perf_counter() - t0
             self.history.append({"iteration": it + 1, "states": len(self.obs), "loss_before": before, "loss": loss,
                                  "updates": cfg.updates_per_iteration, "batch_size": cfg.batch_size, "lr": cfg.lr,
-                                 **stats})
+                                 "actors": cfg.actors, **stats})
             row = self.evaluate()
             self.checkpoint()
             self._say(f"refine: iteration {it + 1}/{cfg.iterations}: {len(self.obs)} states, label gain "
@@ -246,4 +316,5 @@ class SkillRefiner:
         return row if row is not None else self.history[-1]
 
     def close(self) -> None:
+        self.labellers.close()
         self.evals.close()

@@ -62,13 +62,19 @@ class SerialPool:
         pass
 
 
+def init_ray(address: str | None = None):
+    """Ray, started once per process: a local Ray sized to the machine, or the cluster at
+    `address`; returns the module."""
+    import ray
+    if not ray.is_initialized():
+        ray.init(address=address, num_cpus=None if address else os.cpu_count(), include_dashboard=False,
+                 log_to_driver=False, ignore_reinit_error=True, configure_logging=False)
+    return ray
+
+
 class RayPool:
     def __init__(self, n, make_actor_args, actor_kwargs: dict, address: str | None):
-        import ray
-        if not ray.is_initialized():
-            ray.init(address=address, num_cpus=None if address else os.cpu_count(), include_dashboard=False,
-                     log_to_driver=False, ignore_reinit_error=True, configure_logging=False)
-        self.ray = ray
+        self.ray = init_ray(address)
         self.source_handle = ray.remote(num_cpus=0)(VariableSource).remote()
         remote_actor = ray.remote(num_cpus=1)(Actor)
         self.actors = [remote_actor.remote(*make_actor_args(i), source=_RemoteSource(self.source_handle),
