@@ -164,3 +164,12 @@ def test_bench_refine_json_keys():
         assert res[k] > 0, k
     assert res["scaling_2_over_1"] == pytest.approx(res["ray_2_labellers_states_per_s"] / res["ray_1_labeller_states_per_s"])
     assert res["search_env_steps_per_state"] >= 58  # the policy's action + one gradient of 56 + at least one trial
+
+
+def test_refine_ll_refuses_a_bad_config_before_writing_anything(tmp_path, capsys):
+    run = tmp_path / "bad"
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--actors", "0"]) == 2
+    assert "actors must be at least 1, got 0" in capsys.readouterr().err
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--driver-noise", "-0.1"]) == 2
+    assert "driver_noise must be non-negative" in capsys.readouterr().err
+    assert not run.exists()

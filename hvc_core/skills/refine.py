@@ -47,6 +47,17 @@ class RefineConfig:
     actors: int = 1  # labellers, each driving steps_per_iteration / actors env steps per iteration
     seed: int = 0
 
+    def __post_init__(self):
+        for name in ("iterations", "steps_per_iteration", "search_iterations", "updates_per_iteration",
+                     "batch_size", "actors"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"refine config: {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("fd_step", "lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"refine config: {name} must be positive, got {getattr(self, name)}")
+        if self.driver_noise < 0:
+            raise ValueError(f"refine config: driver_noise must be non-negative, got {self.driver_noise}")
+
 
 # What may change on --resume: the budget, how hard the policy is fitted to the labels and
 # how many labellers share the driving, not how states are labelled (every iteration records
