@@ -101,3 +101,30 @@ def test_quat_log_distance_matches_dm_control_quat_dist():
         expected = float(tr.quat_dist(q, q_ref)[0])
         assert quat_log_distance(q, q_ref) == pytest.approx(expected, abs=1e-5)
         assert quat_log_distance(q, -q_ref) == pytest.approx(expected, abs=1e-5)
+
+
+def test_heading_aligned_removes_only_the_heading():
+    from hvc_core.tracking.reward import heading_aligned
+    def axis_angle(axis, angle):
+        axis = np.asarray(axis, float) / np.linalg.norm(axis)
+        return np.r_[np.cos(angle / 2), np.sin(angle / 2) * axis]
+    def quat_mul(a, b):
+        w1, x1, y1, z1 = a
+        w2, x2, y2, z2 = b
+        return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    ref = _features(2)
+    ref.root_quat = axis_angle([0, 0, 1], 0.7)
+    ref.body_vel = np.array([3.0, 0.0, 0.5])
+    yawed = dataclasses.replace(ref, root_quat=quat_mul(axis_angle([0, 0, 1], 0.3), ref.root_quat),
+                                body_vel=np.array([3.0 * np.cos(0.3), 3.0 * np.sin(0.3), 0.5]))
+    r, e = tracking_reward(yawed, ref)
+    assert e["ori"] == pytest.approx(0.15) and r < 1.0  # a pure heading error of 0.3 rad costs E_ori = 0.15
+    aligned = heading_aligned(yawed, ref)
+    np.testing.assert_allclose(aligned.root_quat, ref.root_quat, atol=1e-12)
+    np.testing.assert_allclose(aligned.body_vel, ref.body_vel, atol=1e-12)
+    assert tracking_reward(aligned, ref)[0] == pytest.approx(1.0)
+    # a tilt stays: the walker pitched by 0.4 and yawed by 0.3 keeps E_ori = 0.2 once aligned
+    tilted = dataclasses.replace(yawed, root_quat=quat_mul(yawed.root_quat, axis_angle([0, 1, 0], 0.4)))
+    assert energies(heading_aligned(tilted, ref), ref)["ori"] == pytest.approx(0.2, abs=1e-9)
+    np.testing.assert_array_equal(heading_aligned(tilted, ref).joints_pos, tilted.joints_pos)

@@ -189,7 +189,11 @@ def test_eval_ll_json(skill_runs, capsys):
     res = json.loads(capsys.readouterr().out)
     assert {"clip", "episodes", "fraction_tracked", "mean_reward", "energy_qpos", "energy_ori"} <= set(res)
     assert res["clip"] == "09_04" and res["episodes"] == 2 and 0 < res["fraction_tracked"] <= 1
-    assert 0 <= res["heading_error"] <= res["energy_ori"] + 1e-9  # the heading is part of the root error
+    # the heading is part of the root error: a pure heading error ψ gives E_ori = ψ/2 (an
+    # upright walker's x axis stays near the ground, so half its heading error bounds E_ori)
+    assert 0 <= res["heading_error"] / 2 <= res["energy_ori"] + 1e-9
+    # turning the walker onto the reference's heading can only remove error
+    assert res["mean_reward"] <= res["mean_reward_heading_aligned"] <= 1.0
 
 
 def test_eval_ll_missing_checkpoint(tmp_path, capsys):

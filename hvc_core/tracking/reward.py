@@ -48,17 +48,34 @@ def quat_log_distance(q: np.ndarray, q_ref: np.ndarray) -> float:
     return float(np.arccos(dot))
 
 
+def _yaw(quat: np.ndarray) -> float:
+    w, x, y, z = quat
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
 def heading_error(q: np.ndarray, q_ref: np.ndarray) -> float:
     """|yaw(q) − yaw(q_ref)| in [0, π], yaw being the heading of the root's x axis projected
     onto the ground: the heading part of the root orientation error.
     Not a reward term: a diagnostic, since no global heading reaches the policy (SPEC §4),
     so heading drift is the part of E_ori a tracker cannot see (a pure heading error ψ gives
     E_ori = ψ/2)."""
-    def yaw(quat):
-        w, x, y, z = quat
-        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    d = yaw(q) - yaw(q_ref)
+    d = _yaw(q) - _yaw(q_ref)
     return float(abs((d + np.pi) % (2.0 * np.pi) - np.pi))
+
+
+def heading_aligned(walker: TrackingFeatures, ref: TrackingFeatures) -> TrackingFeatures:
+    """The walker turned about the vertical until its heading is the reference's (root
+    orientation and global velocity rotated; joints, the egocentric end effectors and the
+    root-frame gyro unchanged): what the reward would see without heading drift, the one
+    part of the error that no policy input shows. A diagnostic, never a training signal."""
+    d = _yaw(ref.root_quat) - _yaw(walker.root_quat)
+    c, s = np.cos(d), np.sin(d)
+    w, x, y, z = walker.root_quat
+    hw, hz = np.cos(d / 2.0), np.sin(d / 2.0)  # (hw, 0, 0, hz) ⊗ q: a turn by d about world z
+    quat = np.array([hw * w - hz * z, hw * x - hz * y, hw * y + hz * x, hw * z + hz * w])
+    v = walker.body_vel
+    vel = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+    return dataclasses.replace(walker, root_quat=quat, body_vel=vel)
 
 
 def energies(walker: TrackingFeatures, ref: TrackingFeatures) -> dict[str, float]:
