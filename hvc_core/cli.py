@@ -276,7 +276,8 @@ def cmd_eval_ll(args) -> int:
         env = make_env(cfg, "eval", seed=args.seed)
         if args.search_iterations:
             from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
-            policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations)))
+            policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations,
+                                                                          objective=args.search_objective)))
         res = evaluate(policy, env, args.episodes)
         rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
                      "controller": cfg["controller"], "checkpoint": str(path), **res})
@@ -503,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     rll.add_argument("--iterations", type=int, help="DAgger iterations in total (default 12)")
     rll.add_argument("--steps-per-iteration", type=int, help="env steps driven and labelled per iteration (default 800)")
     rll.add_argument("--search-iterations", type=int, help="L-BFGS-B iterations per labelled state (default 5)")
+    rll.add_argument("--objective", choices=["reward", "heading_aligned"],
+                     help="what the search maximises: the next step's tracking reward (default), or that reward "
+                          "with the walker turned onto the reference heading (no labels for unobservable heading drift)")
     rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 600)")
     rll.add_argument("--batch-size", type=int, help="regression minibatch size (default 128)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
@@ -526,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     ell.add_argument("--search-iterations", type=int, default=0,
                      help="drive with the one-step action search of refine-ll in the loop, this many L-BFGS-B "
                           "iterations per step (slow: the score of refine-ll's expert, not of the policy alone)")
+    ell.add_argument("--search-objective", choices=["reward", "heading_aligned"], default="reward",
+                     help="what that search maximises (refine-ll's --objective)")
     ell.add_argument("--seed", type=int, default=0)
     ell.add_argument("--json", action="store_true")
     ell.set_defaults(func=cmd_eval_ll)

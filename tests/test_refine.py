@@ -173,3 +173,36 @@ def test_refine_ll_refuses_a_bad_config_before_writing_anything(tmp_path, capsys
     assert main(["refine-ll", str(STAND), "--run", str(run), "--driver-noise", "-0.1"]) == 2
     assert "driver_noise must be non-negative" in capsys.readouterr().err
     assert not run.exists()
+
+
+def test_heading_aligned_search_ignores_the_heading_the_policy_cannot_see(stand):
+    """From the reference pose turned by 0.2 rad about the vertical (so the observation is the
+    reference's own), the reward search spends effort turning back; the heading-aligned search
+    scores the next step as if the heading were right, never below the policy's action."""
+    from hvc_core.tracking.reward import heading_aligned, tracking_reward
+    policy, env = stand
+    env.reset(start_frame=10)
+    qpos, qvel = env.sim.data.qpos.copy(), env.sim.data.qvel.copy()
+    c, s = np.cos(0.1), np.sin(0.1)  # the root quaternion pre-multiplied by a 0.2 rad turn about z
+    w, x, y, z = qpos[3:7]
+    qpos[3:7] = [c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w]
+    obs = env.set_state(qpos, qvel, frame=10)
+
+    def aligned_reward(a):
+        with env.peeking() as e:
+            e.step(a)
+            ref = e.reference_features(e.frame)
+            return tracking_reward(heading_aligned(e.walker_features(), ref), ref, e.config.reward)[0]
+    with torch.no_grad():
+        a0 = policy(torch.as_tensor(obs)).numpy()
+    searches = {k: OneStepSearch(env, policy, RefineConfig(search_iterations=2, objective=k))
+                for k in ("reward", "heading_aligned")}
+    labels = {k: search(obs) for k, search in searches.items()}
+    np.testing.assert_array_equal(env.sim.data.qpos, qpos)  # searching leaves the env where it was
+    assert aligned_reward(labels["heading_aligned"]) >= aligned_reward(a0) - 1e-9
+    assert aligned_reward(labels["heading_aligned"]) - aligned_reward(a0) == pytest.approx(
+        searches["heading_aligned"].last_gain, abs=1e-9)
+    assert env.peek(a0).reward < aligned_reward(a0) - 0.02  # the turn costs the true reward …
+    assert not np.allclose(labels["reward"], labels["heading_aligned"])  # … and the two searches differ
+    with pytest.raises(ValueError, match="objective must be one of"):
+        RefineConfig(objective="heading")

@@ -32,6 +32,7 @@ from scipy.optimize import minimize
 from hvc_core.io import write_json_atomic
 from hvc_core.runs.metrics import MetricsWriter
 from hvc_core.skills.networks import GaussianPolicy
+from hvc_core.tracking.reward import heading_aligned, tracking_reward
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +40,10 @@ class RefineConfig:
     iterations: int = 12
     steps_per_iteration: int = 800  # env steps driven (and labelled) per iteration
     search_iterations: int = 5  # L-BFGS-B iterations of the one-step search, per state
+    # What the search maximises: the next step's tracking reward ("reward"), or that reward with
+    # the walker turned onto the reference's heading ("heading_aligned"), so that labels do not
+    # carry heading corrections the policy cannot observe the need for (no global inputs).
+    objective: str = "reward"
     fd_step: float = 1e-4  # finite-difference step of the search's gradient
     driver_noise: float = 0.02  # Gaussian noise on the policy's mean action while it drives
     updates_per_iteration: int = 600  # regression minibatches on the aggregate, per iteration
@@ -55,9 +60,13 @@ class RefineConfig:
         for name in ("fd_step", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refine config: {name} must be positive, got {getattr(self, name)}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"refine config: objective must be one of {sorted(OBJECTIVES)}, got {self.objective!r}")
         if self.driver_noise < 0:
             raise ValueError(f"refine config: driver_noise must be non-negative, got {self.driver_noise}")
 
+
+OBJECTIVES = {"reward", "heading_aligned"}
 
 # What may change on --resume: the budget, how hard the policy is fitted to the labels and
 # how many labellers share the driving, not how states are labelled (every iteration records
@@ -67,8 +76,9 @@ RESUMABLE_CHANGES = {"iterations", "updates_per_iteration", "batch_size", "lr", 
 
 class OneStepSearch:
     """The expert: from the env's current state, the action (in [−1, 1]) that maximises the
-    tracking reward of the next control step, searched from the policy's mean action; the
-    policy's action when no better one is found. Counts the simulated steps it spends."""
+    tracking reward of the next control step (or its heading-aligned version, `objective`),
+    searched from the policy's mean action; the policy's action when no better one is found.
+    Counts the simulated steps it spends."""
 
     def __init__(self, env, policy: GaussianPolicy, cfg: RefineConfig):
         self.env, self.policy, self.cfg = env, policy, cfg
@@ -77,8 +87,13 @@ class OneStepSearch:
 
     def _reward(self, action: np.ndarray) -> float:
         self.sim_steps += 1
-        res = self.env.peek(action.astype(np.float32))
-        return res.reward if not res.terminated else res.reward - 1.0  # a fall is never "better"
+        with self.env.peeking() as env:
+            res = env.step(action.astype(np.float32))
+            reward = res.reward
+            if self.cfg.objective == "heading_aligned":
+                ref = env.reference_features(env.frame)
+                reward = tracking_reward(heading_aligned(env.walker_features(), ref), ref, env.config.reward)[0]
+        return reward if not res.terminated else reward - 1.0  # a fall is never "better"
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():

@@ -11,6 +11,7 @@ steerable and switching controllers only change how that reference is built.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import mujoco
@@ -193,19 +194,26 @@ class TrackingEnv:
         self.sim.set_state(qpos, qvel)
         return self.observation()
 
-    def peek(self, action: np.ndarray) -> StepResult:
-        """What `step(action)` would give from the current state, leaving the env as it was
-        (for searches over actions; the whole simulator state is copied and put back)."""
+    @contextlib.contextmanager
+    def peeking(self):
+        """Whatever is stepped or read inside the block, the env is put back as it was on
+        leaving it (for searches over actions; the whole simulator state is copied and
+        restored)."""
         m, d = self.sim.model, self.sim.data
         if self._saved is None:
             self._saved = mujoco.MjData(m)
         mujoco.mj_copyData(self._saved, m, d)
         frame = self.frame
         try:
-            return self.step(action)
+            yield self
         finally:
             mujoco.mj_copyData(d, m, self._saved)
             self.frame = frame
+
+    def peek(self, action: np.ndarray) -> StepResult:
+        """What `step(action)` would give from the current state, leaving the env as it was."""
+        with self.peeking():
+            return self.step(action)
 
     def step(self, action: np.ndarray) -> StepResult:
         self.sim.step(np.clip(action, -1.0, 1.0))
