@@ -75,8 +75,8 @@ def init_ray(address: str | None = None):
 class RayPool:
     def __init__(self, n, make_actor_args, actor_kwargs: dict, address: str | None):
         self.ray = init_ray(address)
-        self.source_handle = ray.remote(num_cpus=0)(VariableSource).remote()
-        remote_actor = ray.remote(num_cpus=1)(Actor)
+        self.source_handle = self.ray.remote(num_cpus=0)(VariableSource).remote()
+        remote_actor = self.ray.remote(num_cpus=1)(Actor)
         self.actors = [remote_actor.remote(*make_actor_args(i), source=_RemoteSource(self.source_handle),
                                            **actor_kwargs) for i in range(n)]
         self.pending: dict = {}
