@@ -150,6 +150,11 @@ def test_labellers_on_ray_label_the_same_states_as_in_process():
     assert local["search_env_steps"] >= 7 * 58
     assert not np.array_equal(local["obs"][0], local["obs"][4])  # labeller 1 starts elsewhere
     assert np.all(np.abs(local["act"]) <= 1.0)
+    # fewer states than labellers: the idle ones are left out, not averaged in
+    pool = LabellerPool(cfg, int(src["obs_size"]), int(src["action_size"]), RefineConfig(search_iterations=1, actors=3),
+                        serial=True)
+    one = pool.label(params, 1, iteration=0)
+    assert one["obs"].shape == (1, int(src["obs_size"])) and all(np.isfinite(v) for v in one["stats"].values())
 
 
 def test_bench_refine_json_keys():

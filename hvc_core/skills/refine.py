@@ -212,12 +212,12 @@ class LabellerPool:
 
     def label(self, params: dict, steps: int, iteration: int) -> dict:
         """Drive and label `steps` states in all; their stats are per-state means over labellers."""
-        shares = split_steps(steps, len(self.labellers))
+        busy = [(lab, n) for lab, n in zip(self.labellers, split_steps(steps, len(self.labellers))) if n > 0]
         if self.ray is None:
-            parts = [lab.collect(params, n, iteration) for lab, n in zip(self.labellers, shares)]
+            parts = [lab.collect(params, n, iteration) for lab, n in busy]
         else:
             ref = self.ray.put(params)
-            parts = self.ray.get([lab.collect.remote(ref, n, iteration) for lab, n in zip(self.labellers, shares)])
+            parts = self.ray.get([lab.collect.remote(ref, n, iteration) for lab, n in busy])
         weights = np.asarray([len(p["obs"]) for p in parts], np.float64)
         stats = {k: float(np.average([p["stats"][k] for p in parts], weights=weights)) for k in parts[0]["stats"]}
         return {"obs": np.concatenate([p["obs"] for p in parts]), "act": np.concatenate([p["act"] for p in parts]),
