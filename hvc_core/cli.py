@@ -273,7 +273,7 @@ def cmd_eval_ll(args) -> int:
                 raise CliError(f"--transitions {args.transitions}: {why} of {path}; the policy's 1-of-k input "
                                "would mean other behaviours")
             cfg = {**cfg, "transitions": args.transitions}
-        env = make_env(cfg, "eval", seed=args.seed)
+        env = make_env(cfg, {"held-out": "eval", "all": "all"}[args.starts], seed=args.seed)
         if args.search_iterations:
             from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
             policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations,
@@ -530,6 +530,10 @@ def build_parser() -> argparse.ArgumentParser:
     ell.add_argument("--search-iterations", type=int, default=0,
                      help="drive with the one-step action search of refine-ll in the loop, this many L-BFGS-B "
                           "iterations per step (slow: the score of refine-ll's expert, not of the policy alone)")
+    ell.add_argument("--starts", choices=["held-out", "all"], default="held-out",
+                     help="start times to evaluate from: the held-out ones (default, where the targets are "
+                          "measured) or every one, training starts included; with --episodes at least their "
+                          "number, each once")
     ell.add_argument("--search-objective", choices=["reward", "heading_aligned"], default="reward",
                      help="what that search maximises (refine-ll's --objective)")
     ell.add_argument("--seed", type=int, default=0)

@@ -194,6 +194,13 @@ def test_eval_ll_json(skill_runs, capsys):
     assert 0 <= res["heading_error"] / 2 <= res["energy_ori"] + 1e-9
     # turning the walker onto the reference's heading can only remove error
     assert res["mean_reward"] <= res["mean_reward_heading_aligned"] <= 1.0
+    from hvc_core.runs.checkpoint import resolve_checkpoint
+    from hvc_core.skills.tracker import load_policy, make_env
+    cfg = load_policy(resolve_checkpoint(skill_runs / "09_04"))[1]
+    held_out, every = list(make_env(cfg, "eval").start_frames), list(make_env(cfg, "all").start_frames)
+    assert set(res["start_frames"]) <= set(held_out) and len(res["start_frames"]) == 2
+    assert main(["eval-ll", str(skill_runs / "09_04"), "--episodes", str(len(every)), "--starts", "all", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["start_frames"] == sorted(int(f) for f in every)
 
 
 def test_eval_ll_missing_checkpoint(tmp_path, capsys):
@@ -416,14 +423,17 @@ def test_eval_ll_on_another_transition_graph(tmp_path, capsys):
 
 
 def test_evaluation_reports_joint_speeds_of_walker_and_reference():
-    """Over whole cycles the reference's joint speed is the clip's own; E_qvel bounds the gap."""
+    """The reference's joint speed is the looped clip's own at the frames stepped to; E_qvel
+    bounds the gap."""
     from hvc_core.skills.tracker import evaluate, load_policy, make_env
     policy, cfg = load_policy("hvc_core/data/skills/run.pt")
     env = make_env(cfg, "eval")
-    env.start_frames = np.array([0])
+    env.start_frames = env.start_frames[:1]  # a held-out start, where the shipped run tracks to the end
     res = evaluate(policy, env, episodes=1)
-    assert res["fraction_tracked"] == 1.0 and res["episode_length"] == 4 * env.clip.num_frames  # four cycles
-    clip_speed = np.abs(env.clip.qvel[:, env.humanoid.joint_qvel]).mean()
+    start, n, T = int(env.start_frames[0]), int(res["episode_length"]), env.clip.num_frames
+    assert res["fraction_tracked"] == 1.0 and n > 3 * T  # the cycle looped, past three times
+    frames = np.arange(start + 1, start + n + 1) % T
+    clip_speed = np.abs(env.clip.qvel[frames][:, env.humanoid.joint_qvel]).mean()
     assert res["reference_joint_speed"] == pytest.approx(clip_speed, rel=1e-9)
     assert res["joint_speed"] > 0
     assert res["energy_qvel"] >= abs(res["joint_speed"] - res["reference_joint_speed"]) - 1e-12

@@ -140,7 +140,7 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 # --- evaluation ----------------------------------------------------------------------------
 def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
     """Mean fraction tracked, per-step reward and energies over held-out starts (spread
-    evenly over the env's start frames), with E_qvel split into the shares of the body parts
+    evenly over the env's start frames; `start_frames` lists those used), with E_qvel split into the shares of the body parts
     (`energy_qvel_legs` …, summing to `energy_qvel`) and the mean joint speed |q_vel| of the
     walker and of its reference (`joint_speed`, `reference_joint_speed`: a walker that moves
     its joints faster than the reference shows it here), and `mean_reward_heading_aligned`: the
@@ -195,7 +195,8 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
         aligned.append(float(np.mean(ep_aligned)))
         lengths.append(n)
         logs.append(ep_log)
-    out = {"episodes": episodes, "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
+    out = {"episodes": episodes, "start_frames": sorted({int(starts[i % len(starts)]) for i in range(episodes)}),
+           "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
            "episode_length": float(np.mean(lengths)),
            **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
            **{f"energy_qvel_{p}": float(np.mean(v)) for p, v in qvel_parts.items()},
