@@ -418,11 +418,13 @@ def cmd_demo(args) -> int:
         from analyses.skills import rollout
         from hvc_core.mocap.playback import write_video
         import numpy as np
-        r = rollout(zoo["run"], 0, max_steps=90)
+        from hvc_core.skills.tracker import load_policy, make_env
+        start = int(make_env(load_policy(zoo["run"])[1], "eval").start_frames[0])  # as the table: held out
+        r = rollout(zoo["run"], start, max_steps=90)
         frames = [np.concatenate([a, b], axis=1) for a, b in zip(r["reference_frames"], r["physics_frames"])]
         write_video(out / "run_rollout.mp4", frames, r["clip"].frame_rate)
-        print(f"\nrollout video (reference | physics) of the run skill: {out / 'run_rollout.mp4'} "
-              f"({r['steps']} steps{', fell' if r['fell'] else ''})")
+        print(f"\nrollout video (reference | physics) of the run skill from held-out start {start}: "
+              f"{out / 'run_rollout.mp4'} ({r['steps']} steps{', fell' if r['fell'] else ''})")
     print("\nOpen the dashboard with:  .venv/bin/hvc app   (then http://127.0.0.1:8501)")
     return 0
 

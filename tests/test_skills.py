@@ -498,6 +498,7 @@ def test_demo_runs_every_step_on_the_shipped_default(tmp_path, capsys):
     frags = json.loads((tmp_path / "fragments.json").read_text())
     assert len(frags["fragments"]) == 61
     assert (tmp_path / "run_rollout.mp4").stat().st_size > 1000
+    assert "of the run skill from held-out start 2:" in out  # the first of the run cycle's held-out starts
     assert "hvc app" in out
 
 
