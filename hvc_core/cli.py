@@ -431,6 +431,10 @@ def cmd_demo(args) -> int:
 
 def cmd_bench_refine(args) -> int:
     from hvc_core.bench.refine_bench import bench_refine
+    from hvc_core.skills.zoo import ZOO_DIR, zoo_entries
+    if not (ZOO_DIR / f"{args.skill}.pt").is_file():
+        raise CliError(f"--skill {args.skill}: no such shipped skill in {ZOO_DIR} "
+                       f"(shipped: {', '.join(name for name, _ in zoo_entries())})")
     _print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations),
                   args.json)
     return 0

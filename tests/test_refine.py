@@ -178,6 +178,8 @@ def test_refine_ll_refuses_a_bad_config_before_writing_anything(tmp_path, capsys
     assert main(["refine-ll", str(STAND), "--run", str(run), "--driver-noise", "-0.1"]) == 2
     assert "driver_noise must be non-negative" in capsys.readouterr().err
     assert not run.exists()
+    assert main(["bench", "refine", "--skill", "walk"]) == 2
+    assert "--skill walk: no such shipped skill" in capsys.readouterr().err
 
 
 def test_heading_aligned_search_ignores_the_heading_the_policy_cannot_see(stand):
