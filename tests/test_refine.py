@@ -213,3 +213,20 @@ def test_heading_aligned_search_ignores_the_heading_the_policy_cannot_see(stand)
     assert not np.allclose(labels["reward"], labels["heading_aligned"])  # … and the two searches differ
     with pytest.raises(ValueError, match="objective must be one of"):
         RefineConfig(objective="heading")
+
+
+def test_refine_ll_heading_aligned_objective_is_saved_and_kept_on_resume(tmp_path, capsys):
+    run = tmp_path / "refine-stand-ha"
+    tiny = ["--steps-per-iteration", "6", "--search-iterations", "1", "--updates-per-iteration", "2",
+            "--eval-episodes", "1"]
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--iterations", "1", "--objective", "heading_aligned",
+                 *tiny]) == 0
+    assert json.loads((run / "config.json").read_text())["refine"]["objective"] == "heading_aligned"
+    # labels come from another search under another objective: refused on resume, the key named
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
+                 "--objective", "reward"]) == 2
+    assert "'objective'" in capsys.readouterr().err
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny]) == 0
+    last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
+    assert last["refine"]["obs"].shape[0] == 12
+    assert json.loads((run / "config.json").read_text())["refine"]["objective"] == "heading_aligned"
