@@ -7,14 +7,15 @@ import time
 import torch
 
 from hvc_core.skills.refine import LabellerPool, RefineConfig, regress
-from hvc_core.skills.tracker import load_policy
+from hvc_core.runs.checkpoint import load_checkpoint
+from hvc_core.skills.tracker import policy_from_checkpoint
 from hvc_core.skills.zoo import ZOO_DIR
 
 
 def bench_refine(skill: str = "run", states: int = 40, search_iterations: int = 2) -> dict:
     path = ZOO_DIR / f"{skill}.pt"
-    policy, cfg = load_policy(path)
-    data = torch.load(path, weights_only=True)
+    data = load_checkpoint(path)
+    policy, cfg = policy_from_checkpoint(data, path)
     obs_size, action_size = int(data["obs_size"]), int(data["action_size"])
     params = {k: v.clone() for k, v in policy.state_dict().items()}
     torch.set_num_threads(1)

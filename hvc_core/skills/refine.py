@@ -32,7 +32,6 @@ from scipy.optimize import minimize
 from hvc_core.io import write_json_atomic
 from hvc_core.runs.metrics import MetricsWriter
 from hvc_core.skills.networks import GaussianPolicy
-from hvc_core.tracking.reward import heading_aligned, tracking_reward
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,10 +88,7 @@ class OneStepSearch:
         self.sim_steps += 1
         with self.env.peeking() as env:
             res = env.step(action.astype(np.float32))
-            reward = res.reward
-            if self.cfg.objective == "heading_aligned":
-                ref = env.reference_features(env.frame)
-                reward = tracking_reward(heading_aligned(env.walker_features(), ref), ref, env.config.reward)[0]
+            reward = env.heading_aligned_reward() if self.cfg.objective == "heading_aligned" else res.reward
         return reward if not res.terminated else reward - 1.0  # a fall is never "better"
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
 from hvc_core.skills.networks import GaussianPolicy
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
-from hvc_core.tracking.reward import heading_aligned, heading_error, tracking_reward
+from hvc_core.tracking.reward import heading_error
 from hvc_core.training.system import ActorLearnerSystem, SystemConfig
 
 CONTROLLERS = ("clip", "steerable", "switching")
@@ -156,8 +156,10 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
     parts = env.humanoid.joint_parts()
     qvel_parts = {p: [] for p in parts}  # each part's share of E_qvel (the shares sum to it)
     speeds, ref_speeds = [], []  # mean |joint velocity| of the walker and of its reference
+    used = set()  # the start frames evaluated
     for i in range(episodes):
         obs = env.reset(start_frame=int(starts[i % len(starts)]))
+        used.add(int(env.start_frame))
         ep_r, ep_aligned, n, budget = [], [], 0, env.episode_budget
         ep_log = {"start_frame": int(env.start_frame), "rewards": [], "energies": [], "qpos": []}
         while True:
@@ -169,7 +171,7 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
             ep_r.append(res.reward)
             ref = env.reference_features(env.frame)
             headings.append(heading_error(env.sim.data.qpos[3:7], ref.root_quat))
-            ep_aligned.append(tracking_reward(heading_aligned(env.walker_features(), ref), ref, env.config.reward)[0])
+            ep_aligned.append(env.heading_aligned_reward())
             qvel = env.sim.data.qvel[env.humanoid.joint_qvel]
             dv = np.abs(qvel - ref.joints_vel)
             speeds.append(np.abs(qvel).mean())
@@ -195,7 +197,7 @@ def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = T
         aligned.append(float(np.mean(ep_aligned)))
         lengths.append(n)
         logs.append(ep_log)
-    out = {"episodes": episodes, "start_frames": sorted({int(starts[i % len(starts)]) for i in range(episodes)}),
+    out = {"episodes": episodes, "start_frames": sorted(used),
            "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
            "episode_length": float(np.mean(lengths)),
            **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},

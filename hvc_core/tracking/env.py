@@ -20,7 +20,7 @@ import numpy as np
 from hvc_core.mocap.clip import Clip, ReferencePoser
 from hvc_core.sim.humanoid import CONTROL_TIMESTEP, floor_model
 from hvc_core.sim.physics import HumanoidSim
-from hvc_core.tracking.reward import RewardConfig, TrackingFeatures, tracking_reward
+from hvc_core.tracking.reward import RewardConfig, TrackingFeatures, heading_aligned, tracking_reward
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +131,12 @@ class TrackingEnv:
         return TrackingFeatures(d.qpos[h.joint_qpos], d.qvel[h.joint_qvel], d.qpos[3:7],
                                 self.sim.end_effectors_egocentric(), d.qvel[0:3],
                                 d.sensordata[h.sensor_gyro])
+
+    def heading_aligned_reward(self) -> float:
+        """The tracking reward of the current state with the walker turned onto the reference's
+        heading (`heading_aligned`): the reward without the heading drift no input shows."""
+        ref = self.reference_features(self.frame)
+        return tracking_reward(heading_aligned(self.walker_features(), ref), ref, self.config.reward)[0]
 
     def clip_time(self, frame: int) -> float:
         """Normalized time input: frame/(T−1), or the sawtooth phase for cyclic clips."""

@@ -67,7 +67,8 @@ def heading_aligned(walker: TrackingFeatures, ref: TrackingFeatures) -> Tracking
     """The walker turned about the vertical until its heading is the reference's (root
     orientation and global velocity rotated; joints, the egocentric end effectors and the
     root-frame gyro unchanged): what the reward would see without heading drift, the one
-    part of the error that no policy input shows. A diagnostic, never a training signal."""
+    part of the error that no policy input shows. Not what RL trains on: a diagnostic, and
+    what refine-ll's heading-aligned search scores."""
     d = _yaw(ref.root_quat) - _yaw(walker.root_quat)
     c, s = np.cos(d), np.sin(d)
     w, x, y, z = walker.root_quat
