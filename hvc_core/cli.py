@@ -8,6 +8,9 @@ from pathlib import Path
 
 import hvc_core  # noqa: F401  (chooses the GL backend before mujoco loads)
 
+# refine-ll's search objectives (hvc_core.skills.refine.OBJECTIVES), listed here so the parser loads no torch
+SEARCH_OBJECTIVES = ("reward", "heading_aligned", "heading_increment")
+
 
 class CliError(Exception):
     """An error already phrased for the user (file, field, expectation)."""
@@ -510,9 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
     rll.add_argument("--iterations", type=int, help="DAgger iterations in total (default 12)")
     rll.add_argument("--steps-per-iteration", type=int, help="env steps driven and labelled per iteration (default 800)")
     rll.add_argument("--search-iterations", type=int, help="L-BFGS-B iterations per labelled state (default 5)")
-    rll.add_argument("--objective", choices=["reward", "heading_aligned"],
-                     help="what the search maximises: the next step's tracking reward (default), or that reward "
-                          "with the walker turned onto the reference heading (no labels for unobservable heading drift)")
+    rll.add_argument("--objective", choices=SEARCH_OBJECTIVES,
+                     help="what the search maximises: the next step's tracking reward (default); that reward "
+                          "with the walker turned onto the reference heading (no labels for unobservable heading "
+                          "drift); or turned by its heading offset before the step (only the step's own drift counts)")
     rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 600)")
     rll.add_argument("--batch-size", type=int, help="regression minibatch size (default 128)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
@@ -540,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start times to evaluate from: the held-out ones (default, where the targets are "
                           "measured) or every one, training starts included; with --episodes at least their "
                           "number, each once")
-    ell.add_argument("--search-objective", choices=["reward", "heading_aligned"], default="reward",
+    ell.add_argument("--search-objective", choices=SEARCH_OBJECTIVES, default="reward",
                      help="what that search maximises (refine-ll's --objective)")
     ell.add_argument("--seed", type=int, default=0)
     ell.add_argument("--json", action="store_true")

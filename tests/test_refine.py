@@ -215,6 +215,42 @@ def test_heading_aligned_search_ignores_the_heading_the_policy_cannot_see(stand)
         RefineConfig(objective="heading")
 
 
+def test_heading_increment_search_scores_only_the_drift_the_step_adds(stand):
+    """From the reference state the heading-increment score is the reward itself (no drift
+    yet); from the same state turned by 0.2 rad about the vertical (positions and velocities
+    turned consistently, so the physics is the same) it is the unturned state's reward again,
+    where the plain reward pays for the turn: the drift already there does not count."""
+    policy, env = stand
+    obs = env.reset(start_frame=10)
+    qpos, qvel = env.sim.data.qpos.copy(), env.sim.data.qvel.copy()
+    search = OneStepSearch(env, policy, RefineConfig(search_iterations=1, objective="heading_increment"))
+    with torch.no_grad():
+        a0 = policy(torch.as_tensor(obs)).numpy()
+
+    def scores():
+        search._turn = env.heading_offset()
+        return search._reward(a0.astype(np.float64)), env.peek(a0).reward
+    increment, reward = scores()
+    assert env.heading_offset() == pytest.approx(0.0, abs=1e-9)
+    assert increment == pytest.approx(reward, abs=1e-9)
+    c, s = np.cos(0.1), np.sin(0.1)  # a 0.2 rad turn about z: root quaternion, position, velocity
+    w, x, y, z = qpos[3:7]
+    turned_qpos, turned_qvel = qpos.copy(), qvel.copy()
+    turned_qpos[3:7] = [c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w]
+    cz, sz = np.cos(0.2), np.sin(0.2)
+    turned_qpos[0:2] = [cz * qpos[0] - sz * qpos[1], sz * qpos[0] + cz * qpos[1]]
+    turned_qvel[0:2] = [cz * qvel[0] - sz * qvel[1], sz * qvel[0] + cz * qvel[1]]  # angular part is local
+    obs_turned = env.set_state(turned_qpos, turned_qvel, frame=10)
+    np.testing.assert_allclose(obs_turned, obs, atol=1e-5)  # the policy sees the same state
+    assert env.heading_offset() == pytest.approx(-0.2, abs=1e-6)
+    increment_turned, reward_turned = scores()
+    assert increment_turned == pytest.approx(reward, abs=1e-4)
+    assert reward_turned < reward - 0.02
+    label = search(obs_turned)
+    np.testing.assert_array_equal(env.sim.data.qpos, turned_qpos)  # searching leaves the env where it was
+    assert search.last_gain >= 0.0 and label.shape == a0.shape
+
+
 def test_refine_ll_heading_aligned_objective_is_saved_and_kept_on_resume(tmp_path, capsys):
     run = tmp_path / "refine-stand-ha"
     tiny = ["--steps-per-iteration", "6", "--search-iterations", "1", "--updates-per-iteration", "2",
@@ -230,3 +266,9 @@ def test_refine_ll_heading_aligned_objective_is_saved_and_kept_on_resume(tmp_pat
     last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
     assert last["refine"]["obs"].shape[0] == 12
     assert json.loads((run / "config.json").read_text())["refine"]["objective"] == "heading_aligned"
+
+
+def test_the_cli_offers_exactly_the_search_objectives():
+    from hvc_core.cli import SEARCH_OBJECTIVES
+    from hvc_core.skills.refine import OBJECTIVES
+    assert set(SEARCH_OBJECTIVES) == OBJECTIVES and len(SEARCH_OBJECTIVES) == len(OBJECTIVES)

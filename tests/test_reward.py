@@ -128,3 +128,22 @@ def test_heading_aligned_removes_only_the_heading():
     tilted = dataclasses.replace(yawed, root_quat=quat_mul(yawed.root_quat, axis_angle([0, 1, 0], 0.4)))
     assert energies(heading_aligned(tilted, ref), ref)["ori"] == pytest.approx(0.2, abs=1e-9)
     np.testing.assert_array_equal(heading_aligned(tilted, ref).joints_pos, tilted.joints_pos)
+
+
+def test_turning_by_an_earlier_offset_leaves_only_the_heading_added_since():
+    """The heading-increment score: the walker turned by the offset it had one step earlier
+    keeps as heading error only its yaw change minus the reference's over that step."""
+    from hvc_core.tracking.reward import heading_offset, turned
+    def yawed(features, yaw):
+        return dataclasses.replace(features, root_quat=np.r_[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    base = _features(3)
+    walker0, ref0 = yawed(base, 0.50), yawed(base, 0.20)  # walker 0.3 rad left of the reference
+    walker1, ref1 = yawed(base, 0.58), yawed(base, 0.25)  # walker turns 0.08, reference 0.05
+    offset = heading_offset(walker0, ref0)
+    assert offset == pytest.approx(-0.3)
+    assert heading_error(turned(walker1, offset).root_quat, ref1.root_quat) == pytest.approx(0.03)
+    assert heading_error(walker1.root_quat, ref1.root_quat) == pytest.approx(0.33)
+    # offsets wrap: the short way round across ±π
+    assert heading_offset(yawed(base, 3.0), yawed(base, -3.0)) == pytest.approx(2 * np.pi - 6.0)
+    moving = dataclasses.replace(walker1, body_vel=np.array([2.0, 0.0, 0.1]))
+    np.testing.assert_allclose(turned(moving, np.pi / 2).body_vel, [0.0, 2.0, 0.1], atol=1e-12)

@@ -39,9 +39,12 @@ class RefineConfig:
     iterations: int = 12
     steps_per_iteration: int = 800  # env steps driven (and labelled) per iteration
     search_iterations: int = 5  # L-BFGS-B iterations of the one-step search, per state
-    # What the search maximises: the next step's tracking reward ("reward"), or that reward with
+    # What the search maximises: the next step's tracking reward ("reward"); that reward with
     # the walker turned onto the reference's heading ("heading_aligned"), so that labels do not
-    # carry heading corrections the policy cannot observe the need for (no global inputs).
+    # carry heading corrections the policy cannot observe the need for (no global inputs); or
+    # with the walker turned by the heading offset it had before the step ("heading_increment"),
+    # so that only the heading error the step itself adds counts (a yaw-rate error, which the
+    # gyro shows), the drift already there does not.
     objective: str = "reward"
     fd_step: float = 1e-4  # finite-difference step of the search's gradient
     driver_noise: float = 0.02  # Gaussian noise on the policy's mean action while it drives
@@ -65,7 +68,7 @@ class RefineConfig:
             raise ValueError(f"refine config: driver_noise must be non-negative, got {self.driver_noise}")
 
 
-OBJECTIVES = {"reward", "heading_aligned"}
+OBJECTIVES = {"reward", "heading_aligned", "heading_increment"}
 
 # What may change on --resume: the budget, how hard the policy is fitted to the labels and
 # how many labellers share the driving, not how states are labelled (every iteration records
@@ -83,15 +86,20 @@ class OneStepSearch:
         self.env, self.policy, self.cfg = env, policy, cfg
         self.sim_steps = 0
         self.last_gain = 0.0  # reward of the searched action minus the policy's, last call
+        self._turn = None  # the heading offset before the step searched over (heading_increment)
 
     def _reward(self, action: np.ndarray) -> float:
         self.sim_steps += 1
         with self.env.peeking() as env:
             res = env.step(action.astype(np.float32))
-            reward = env.heading_aligned_reward() if self.cfg.objective == "heading_aligned" else res.reward
+            if self.cfg.objective == "reward":
+                reward = res.reward
+            else:
+                reward = env.heading_aligned_reward(self._turn)
         return reward if not res.terminated else reward - 1.0  # a fall is never "better"
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        self._turn = self.env.heading_offset() if self.cfg.objective == "heading_increment" else None
         with torch.no_grad():
             a0 = self.policy(torch.as_tensor(obs)).numpy().astype(np.float64)
         r0 = self._reward(a0)

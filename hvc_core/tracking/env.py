@@ -20,7 +20,8 @@ import numpy as np
 from hvc_core.mocap.clip import Clip, ReferencePoser
 from hvc_core.sim.humanoid import CONTROL_TIMESTEP, floor_model
 from hvc_core.sim.physics import HumanoidSim
-from hvc_core.tracking.reward import RewardConfig, TrackingFeatures, heading_aligned, tracking_reward
+from hvc_core.tracking.reward import (RewardConfig, TrackingFeatures, heading_aligned, heading_offset, tracking_reward,
+                                      turned)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,11 +133,18 @@ class TrackingEnv:
                                 self.sim.end_effectors_egocentric(), d.qvel[0:3],
                                 d.sensordata[h.sensor_gyro])
 
-    def heading_aligned_reward(self) -> float:
+    def heading_offset(self) -> float:
+        """The turn that puts the walker onto the reference's heading now (`heading_offset`)."""
+        return heading_offset(self.walker_features(), self.reference_features(self.frame))
+
+    def heading_aligned_reward(self, turn: float | None = None) -> float:
         """The tracking reward of the current state with the walker turned onto the reference's
-        heading (`heading_aligned`): the reward without the heading drift no input shows."""
-        ref = self.reference_features(self.frame)
-        return tracking_reward(heading_aligned(self.walker_features(), ref), ref, self.config.reward)[0]
+        heading (`heading_aligned`): the reward without the heading drift no input shows. With
+        `turn`, the walker is turned by that angle instead (e.g. the offset of an earlier step,
+        which leaves the heading error added since)."""
+        walker, ref = self.walker_features(), self.reference_features(self.frame)
+        aligned = heading_aligned(walker, ref) if turn is None else turned(walker, turn)
+        return tracking_reward(aligned, ref, self.config.reward)[0]
 
     def clip_time(self, frame: int) -> float:
         """Normalized time input: frame/(T−1), or the sawtooth phase for cyclic clips."""

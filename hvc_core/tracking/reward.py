@@ -63,20 +63,31 @@ def heading_error(q: np.ndarray, q_ref: np.ndarray) -> float:
     return float(abs((d + np.pi) % (2.0 * np.pi) - np.pi))
 
 
-def heading_aligned(walker: TrackingFeatures, ref: TrackingFeatures) -> TrackingFeatures:
-    """The walker turned about the vertical until its heading is the reference's (root
-    orientation and global velocity rotated; joints, the egocentric end effectors and the
-    root-frame gyro unchanged): what the reward would see without heading drift, the one
-    part of the error that no policy input shows. Not what RL trains on: a diagnostic, and
-    what refine-ll's heading-aligned search scores."""
+def heading_offset(walker: TrackingFeatures, ref: TrackingFeatures) -> float:
+    """The turn about the vertical, in [−π, π), that puts the walker's heading on the
+    reference's (minus the signed heading error)."""
     d = _yaw(ref.root_quat) - _yaw(walker.root_quat)
-    c, s = np.cos(d), np.sin(d)
+    return float((d + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def turned(walker: TrackingFeatures, angle: float) -> TrackingFeatures:
+    """The walker turned about the vertical by `angle` (root orientation and global velocity
+    rotated; joints, the egocentric end effectors and the root-frame gyro unchanged)."""
+    c, s = np.cos(angle), np.sin(angle)
     w, x, y, z = walker.root_quat
-    hw, hz = np.cos(d / 2.0), np.sin(d / 2.0)  # (hw, 0, 0, hz) ⊗ q: a turn by d about world z
+    hw, hz = np.cos(angle / 2.0), np.sin(angle / 2.0)  # (hw, 0, 0, hz) ⊗ q: a turn about world z
     quat = np.array([hw * w - hz * z, hw * x - hz * y, hw * y + hz * x, hw * z + hz * w])
     v = walker.body_vel
     vel = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
     return dataclasses.replace(walker, root_quat=quat, body_vel=vel)
+
+
+def heading_aligned(walker: TrackingFeatures, ref: TrackingFeatures) -> TrackingFeatures:
+    """The walker turned onto the reference's heading (`turned` by `heading_offset`): what
+    the reward would see without heading drift, the one part of the error that no policy
+    input shows. Not what RL trains on: a diagnostic, and what refine-ll's heading-aligned
+    search scores."""
+    return turned(walker, heading_offset(walker, ref))
 
 
 def energies(walker: TrackingFeatures, ref: TrackingFeatures) -> dict[str, float]:
