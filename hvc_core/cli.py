@@ -280,7 +280,8 @@ def cmd_eval_ll(args) -> int:
         if args.search_iterations:
             from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
             policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations,
-                                                                          objective=args.search_objective)))
+                                                                          objective=args.search_objective,
+                                                                          horizon=args.search_horizon)))
         res = evaluate(policy, env, args.episodes)
         rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
                      "controller": cfg["controller"], "checkpoint": str(path), **res})
@@ -517,6 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what the search maximises: the next step's tracking reward (default); that reward "
                           "with the walker turned onto the reference heading (no labels for unobservable heading "
                           "drift); or turned by its heading offset before the step (only the step's own drift counts)")
+    rll.add_argument("--horizon", type=int, help="control steps each candidate action is scored over, the policy "
+                     "driving after it (default 1: the next step only)")
     rll.add_argument("--updates-per-iteration", type=int, help="regression minibatches per iteration (default 600)")
     rll.add_argument("--batch-size", type=int, help="regression minibatch size (default 128)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
@@ -544,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start times to evaluate from: the held-out ones (default, where the targets are "
                           "measured) or every one, training starts included; with --episodes at least their "
                           "number, each once")
+    ell.add_argument("--search-horizon", type=int, default=1, help="steps each candidate is scored over (refine-ll's --horizon)")
     ell.add_argument("--search-objective", choices=SEARCH_OBJECTIVES, default="reward",
                      help="what that search maximises (refine-ll's --objective)")
     ell.add_argument("--seed", type=int, default=0)

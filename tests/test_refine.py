@@ -55,6 +55,32 @@ def test_one_step_search_beats_the_policy_on_the_next_step(stand):
     assert search.sim_steps > 4 * 57  # at least one finite-difference gradient (56 actions + 1) per state
 
 
+def test_search_horizon_scores_the_candidate_then_the_policy(stand):
+    """With horizon 3 a candidate's score is the mean reward of its step and of two more steps
+    driven by the policy's mean action, computed here by hand; the env is left as it was and
+    each score costs three simulated steps."""
+    policy, env = stand
+    obs = env.reset(start_frame=10)
+    qpos = env.sim.data.qpos.copy()
+    search = OneStepSearch(env, policy, RefineConfig(search_iterations=1, horizon=3))
+    candidate = np.random.default_rng(1).uniform(-0.2, 0.2, env.action_size)
+    score = search._reward(candidate)
+    np.testing.assert_array_equal(env.sim.data.qpos, qpos)
+    assert search.sim_steps == 3
+    with env.peeking() as e:
+        rewards = [e.step(candidate.astype(np.float32)).reward]
+        for _ in range(2):
+            with torch.no_grad():
+                a = policy(torch.as_tensor(e.observation())).numpy()
+            rewards.append(e.step(a).reward)
+    assert score == pytest.approx(np.mean(rewards), abs=1e-12)
+    assert score != pytest.approx(env.peek(candidate.astype(np.float32)).reward, abs=1e-6)  # not the first step alone
+    label = search(obs)
+    assert search.last_gain >= 0.0 and np.all(np.abs(label) <= 1.0)
+    with pytest.raises(ValueError, match="horizon must be at least 1"):
+        RefineConfig(horizon=0)
+
+
 def test_regress_moves_the_policy_onto_its_labels():
     torch.manual_seed(0)
     policy = GaussianPolicy(6, 3, (16,))
@@ -262,6 +288,13 @@ def test_refine_ll_heading_aligned_objective_is_saved_and_kept_on_resume(tmp_pat
     assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
                  "--objective", "reward"]) == 2
     assert "'objective'" in capsys.readouterr().err
+    # a run written before a config field existed (here: horizon) resumes with its default
+    config = json.loads((run / "config.json").read_text())
+    del config["refine"]["horizon"]
+    (run / "config.json").write_text(json.dumps(config))
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny,
+                 "--horizon", "2"]) == 2
+    assert "'horizon'" in capsys.readouterr().err
     assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny]) == 0
     last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
     assert last["refine"]["obs"].shape[0] == 12

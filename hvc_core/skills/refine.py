@@ -46,6 +46,10 @@ class RefineConfig:
     # so that only the heading error the step itself adds counts (a yaw-rate error, which the
     # gyro shows), the drift already there does not.
     objective: str = "reward"
+    # Control steps each candidate action is scored over: the candidate, then the policy's own
+    # mean actions; the objective averaged over them, so that an action whose cost comes a few
+    # steps later (a stumble, a fall) is not chosen for the next step's gain alone.
+    horizon: int = 1
     fd_step: float = 1e-4  # finite-difference step of the search's gradient
     driver_noise: float = 0.02  # Gaussian noise on the policy's mean action while it drives
     updates_per_iteration: int = 600  # regression minibatches on the aggregate, per iteration
@@ -55,7 +59,7 @@ class RefineConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("iterations", "steps_per_iteration", "search_iterations", "updates_per_iteration",
+        for name in ("iterations", "steps_per_iteration", "search_iterations", "horizon", "updates_per_iteration",
                      "batch_size", "actors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"refine config: {name} must be at least 1, got {getattr(self, name)}")
@@ -78,25 +82,37 @@ RESUMABLE_CHANGES = {"iterations", "updates_per_iteration", "batch_size", "lr", 
 
 class OneStepSearch:
     """The expert: from the env's current state, the action (in [−1, 1]) that maximises the
-    tracking reward of the next control step (or its heading-aligned version, `objective`),
-    searched from the policy's mean action; the policy's action when no better one is found.
-    Counts the simulated steps it spends."""
+    tracking reward of the next control step (or its heading-aligned or heading-increment
+    version, `objective`), searched from the policy's mean action; the policy's action when no
+    better one is found. With `horizon` H > 1 a candidate is scored by the objective averaged
+    over H steps, the policy's mean action driving after the candidate. Counts the simulated
+    steps it spends."""
 
     def __init__(self, env, policy: GaussianPolicy, cfg: RefineConfig):
         self.env, self.policy, self.cfg = env, policy, cfg
         self.sim_steps = 0
-        self.last_gain = 0.0  # reward of the searched action minus the policy's, last call
+        self.last_gain = 0.0  # score of the searched action minus the policy's, last call
         self._turn = None  # the heading offset before the step searched over (heading_increment)
 
+    def _score(self, env, res) -> float:
+        if self.cfg.objective == "reward":
+            return res.reward
+        return env.heading_aligned_reward(self._turn)
+
     def _reward(self, action: np.ndarray) -> float:
-        self.sim_steps += 1
+        scores = []
         with self.env.peeking() as env:
             res = env.step(action.astype(np.float32))
-            if self.cfg.objective == "reward":
-                reward = res.reward
-            else:
-                reward = env.heading_aligned_reward(self._turn)
-        return reward if not res.terminated else reward - 1.0  # a fall is never "better"
+            self.sim_steps += 1
+            scores.append(self._score(env, res))
+            while len(scores) < self.cfg.horizon and not res.done:
+                with torch.no_grad():
+                    a = self.policy(torch.as_tensor(res.observation)).numpy()
+                res = env.step(a)
+                self.sim_steps += 1
+                scores.append(self._score(env, res))
+        score = float(np.mean(scores))
+        return score if not res.terminated else score - 1.0  # a fall is never "better"
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         self._turn = self.env.heading_offset() if self.cfg.objective == "heading_increment" else None
@@ -253,7 +269,9 @@ class SkillRefiner:
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:
             saved = json.loads((self.run_dir / "config.json").read_text())
-            diffs = [k for k in config_differences(saved["refine"], dataclasses.asdict(cfg))
+            # a field the run's config lacks was added since: the run was written with its default
+            written = {**dataclasses.asdict(RefineConfig()), **saved["refine"]}
+            diffs = [k for k in config_differences(written, dataclasses.asdict(cfg))
                      if k not in RESUMABLE_CHANGES]
             if diffs:
                 raise CheckpointError(f"{existing[0]}: refine config differs from the run's in {diffs}; "
