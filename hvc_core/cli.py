@@ -247,6 +247,8 @@ def cmd_eval_ll(args) -> int:
     from hvc_core.runs.checkpoint import CheckpointError, resolve_checkpoint
     from hvc_core.skills.tracker import evaluate, load_policy, make_env
     from hvc_core.skills.zoo import ZOO_DIR, zoo_entries
+    import torch
+    torch.set_num_threads(1)  # one small forward pass per step: more threads only contend for the cores
 
     if args.zoo:
         targets = [(name, path) for name, path in zoo_entries()]

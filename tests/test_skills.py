@@ -216,7 +216,10 @@ def test_zoo_export_and_eval_zoo(skill_runs, tmp_path, monkeypatch, capsys):
     data = load_checkpoint(p)
     assert "replay" not in data and "opt_actor" not in data["learner"]
     assert p.stat().st_size < 200_000
-    zoo.export_skill(skill_runs / "77_02", "stand", tmp_path / "zoo")
+    assert data["source_run"] == "09_04"
+    one = sorted((skill_runs / "77_02" / "checkpoints").glob("ckpt_*.pt"))[0]  # one checkpoint: its run named too
+    stand = load_checkpoint(zoo.export_skill(one, "stand", tmp_path / "zoo"))
+    assert stand["source_run"] == f"77_02/checkpoints/{one.name}"
     assert main(["eval-ll", "--zoo", "--episodes", "1", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["skill"] for r in rows] == ["run", "stand"]

@@ -19,6 +19,13 @@ def zoo_entries() -> list[tuple[str, Path]]:
     return [(p.stem, p) for p in sorted(ZOO_DIR.glob("*.pt"))]
 
 
+def _source_name(path: Path) -> str:
+    """A run's folder name, or for one checkpoint of a run "<run>/checkpoints/<file>"."""
+    if path.is_file() and path.parent.name == "checkpoints":
+        return f"{path.parent.parent.name}/checkpoints/{path.name}"
+    return path.name
+
+
 def export_skill(run_or_checkpoint: str | Path, name: str, out_dir: Path = ZOO_DIR) -> Path:
     """Write the policy of a run's latest checkpoint to the zoo, with its critic so that
     `train-ll --init-from` can continue the skill without learning a critic afresh (no
@@ -28,7 +35,7 @@ def export_skill(run_or_checkpoint: str | Path, name: str, out_dir: Path = ZOO_D
     small = {"format": FORMAT, "config_json": data["config_json"], "obs_size": data["obs_size"],
              "action_size": data["action_size"], "learner_steps": data["learner_steps"],
              "counters": data["counters"], "learner": {k: data["learner"][k] for k in ("policy", "q") if k in data["learner"]},
-             "source_run": str(Path(run_or_checkpoint).name)}
+             "source_run": _source_name(Path(run_or_checkpoint))}
     path = Path(out_dir) / f"{name}.pt"
     with atomic_path(path) as tmp:
         torch.save(small, tmp)
