@@ -441,8 +441,8 @@ def cmd_bench_refine(args) -> int:
     if not (ZOO_DIR / f"{args.skill}.pt").is_file():
         raise CliError(f"--skill {args.skill}: no such shipped skill in {ZOO_DIR} "
                        f"(shipped: {', '.join(name for name, _ in zoo_entries())})")
-    _print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations),
-                  args.json)
+    _print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations,
+                               objective=args.objective, horizon=args.horizon), args.json)
     return 0
 
 
@@ -625,6 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
     bref.add_argument("--skill", default="run", help="shipped skill whose policy drives (default run)")
     bref.add_argument("--states", type=int, default=40, help="labelled states per labeller per measurement")
     bref.add_argument("--search-iterations", type=int, default=2, help="L-BFGS-B iterations per state")
+    bref.add_argument("--objective", choices=SEARCH_OBJECTIVES, default="reward", help="what the search maximises")
+    bref.add_argument("--horizon", type=int, default=1, help="steps each candidate is scored over")
     bref.add_argument("--json", action="store_true")
     bref.set_defaults(func=cmd_bench_refine)
     return p

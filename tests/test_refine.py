@@ -187,14 +187,16 @@ def test_bench_refine_json_keys():
     import subprocess
     import sys
     out = subprocess.run([sys.executable, "-m", "hvc_core", "bench", "refine", "--json", "--skill", "stand",
-                          "--states", "3", "--search-iterations", "1"], capture_output=True, text=True, timeout=600)
+                          "--states", "3", "--search-iterations", "1", "--horizon", "2"],
+                         capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout)
     for k in ("labelled_states_per_s", "ray_1_labeller_states_per_s", "ray_2_labellers_states_per_s",
               "scaling_2_over_1", "regression_labels_per_s"):
         assert res[k] > 0, k
     assert res["scaling_2_over_1"] == pytest.approx(res["ray_2_labellers_states_per_s"] / res["ray_1_labeller_states_per_s"])
-    assert res["search_env_steps_per_state"] >= 58  # the policy's action + one gradient of 56 + at least one trial
+    # the policy's action + one gradient of 56 + at least one trial, each scored over 2 steps
+    assert res["horizon"] == 2 and res["search_env_steps_per_state"] >= 2 * 58
 
 
 def test_refine_ll_refuses_a_bad_config_before_writing_anything(tmp_path, capsys):

@@ -12,7 +12,8 @@ from hvc_core.skills.tracker import policy_from_checkpoint
 from hvc_core.skills.zoo import ZOO_DIR
 
 
-def bench_refine(skill: str = "run", states: int = 40, search_iterations: int = 2) -> dict:
+def bench_refine(skill: str = "run", states: int = 40, search_iterations: int = 2, objective: str = "reward",
+                 horizon: int = 1) -> dict:
     path = ZOO_DIR / f"{skill}.pt"
     data = load_checkpoint(path)
     policy, cfg = policy_from_checkpoint(data, path)
@@ -21,8 +22,8 @@ def bench_refine(skill: str = "run", states: int = 40, search_iterations: int = 
     torch.set_num_threads(1)
 
     def rate(actors: int, serial: bool) -> tuple[float, dict]:
-        pool = LabellerPool(cfg, obs_size, action_size, RefineConfig(search_iterations=search_iterations,
-                                                                     actors=actors), serial=serial)
+        search = RefineConfig(search_iterations=search_iterations, objective=objective, horizon=horizon, actors=actors)
+        pool = LabellerPool(cfg, obs_size, action_size, search, serial=serial)
         try:
             pool.label(params, actors, iteration=0)  # warm up: labellers built and stepping
             t = time.perf_counter()
@@ -43,7 +44,7 @@ def bench_refine(skill: str = "run", states: int = 40, search_iterations: int = 
     updates = 100
     regress(policy, opt, out["obs"], out["act"], updates, rcfg.batch_size, gen)
     fit_rate = updates * rcfg.batch_size / (time.perf_counter() - t)
-    return {"skill": skill, "search_iterations": search_iterations,
+    return {"skill": skill, "search_iterations": search_iterations, "objective": objective, "horizon": horizon,
             "labelled_states_per_s": local, "search_env_steps_per_state": out["search_env_steps"] / len(out["obs"]),
             "ray_1_labeller_states_per_s": r1, "ray_2_labellers_states_per_s": r2, "scaling_2_over_1": r2 / r1,
             "regression_labels_per_s": fit_rate, "regression_over_labelling": fit_rate / local}
