@@ -146,6 +146,21 @@ def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
     assert scores["1"]["mean_reward"] > scores["0"]["mean_reward"] + 0.01
 
 
+def test_eval_ll_passes_the_search_options_to_the_search(monkeypatch, capsys):
+    from hvc_core.skills import refine
+    searches = []
+
+    def record(search):  # the search as built by eval-ll; the policy itself drives (fast)
+        searches.append(search)
+        return search.policy
+    monkeypatch.setattr(refine, "SearchDriver", record)
+    assert main(["eval-ll", str(STAND), "--episodes", "1", "--search-iterations", "3", "--search-horizon", "2",
+                 "--search-objective", "heading_increment", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+    (cfg,) = [s.cfg for s in searches]
+    assert (cfg.search_iterations, cfg.horizon, cfg.objective) == (3, 2, "heading_increment")
+
+
 def test_split_steps_shares_out_the_remainder_first():
     from hvc_core.skills.refine import split_steps
     assert split_steps(7, 3) == [3, 2, 2]
