@@ -4,7 +4,8 @@ Not part of the paper's method: a stage after its RL (SPEC §4), for skills whos
 step stays below target. From any state the simulator can be copied, so the action that
 maximises the *next* step's tracking reward can be searched for directly: L-BFGS-B over the
 normalised target pose, started at the policy's own action, with finite-difference
-gradients (`OneStepSearch`). Driving with that search in the loop scored about 0.1 reward
+gradients (`OneStepSearch`; `horizon` scores a candidate over a few more steps driven by the
+policy, `objective` chooses what is scored). Driving with that search in the loop scored about 0.1 reward
 per step above the RL turns alone (README; the search only keeps an action that beats the
 policy's on that step). The search is
 then distilled into the policy by DAgger (Ross et al., 2011): the policy drives (its mean
