@@ -101,17 +101,17 @@ class OneStepSearch:
         return env.heading_aligned_reward(self._turn)
 
     def _reward(self, action: np.ndarray) -> float:
-        scores = []
+        scores, a = [], action.astype(np.float32)
         with self.env.peeking() as env:
-            res = env.step(action.astype(np.float32))
-            self.sim_steps += 1
-            scores.append(self._score(env, res))
-            while len(scores) < self.cfg.horizon and not res.done:
-                with torch.no_grad():
-                    a = self.policy(torch.as_tensor(res.observation)).numpy()
+            for h in range(self.cfg.horizon):
+                if h:  # after the candidate, the policy drives
+                    with torch.no_grad():
+                        a = self.policy(torch.as_tensor(res.observation)).numpy()
                 res = env.step(a)
                 self.sim_steps += 1
                 scores.append(self._score(env, res))
+                if res.done:
+                    break
         score = float(np.mean(scores))
         return score if not res.terminated else score - 1.0  # a fall is never "better"
 

@@ -53,21 +53,24 @@ def _yaw(quat: np.ndarray) -> float:
     return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
 
 
+def _yaw_difference(q: np.ndarray, q_ref: np.ndarray) -> float:
+    """yaw(q) − yaw(q_ref), wrapped into [−π, π)."""
+    return float((_yaw(q) - _yaw(q_ref) + np.pi) % (2.0 * np.pi) - np.pi)
+
+
 def heading_error(q: np.ndarray, q_ref: np.ndarray) -> float:
     """|yaw(q) − yaw(q_ref)| in [0, π], yaw being the heading of the root's x axis projected
     onto the ground: the heading part of the root orientation error.
     Not a reward term: a diagnostic, since no global heading reaches the policy (SPEC §4),
     so heading drift is the part of E_ori a tracker cannot see (a pure heading error ψ gives
     E_ori = ψ/2)."""
-    d = _yaw(q) - _yaw(q_ref)
-    return float(abs((d + np.pi) % (2.0 * np.pi) - np.pi))
+    return abs(_yaw_difference(q, q_ref))
 
 
 def heading_offset(walker: TrackingFeatures, ref: TrackingFeatures) -> float:
     """The turn about the vertical, in [−π, π), that puts the walker's heading on the
     reference's (minus the signed heading error)."""
-    d = _yaw(ref.root_quat) - _yaw(walker.root_quat)
-    return float((d + np.pi) % (2.0 * np.pi) - np.pi)
+    return _yaw_difference(ref.root_quat, walker.root_quat)
 
 
 def turned(walker: TrackingFeatures, angle: float) -> TrackingFeatures:
