@@ -279,14 +279,19 @@ def cmd_eval_ll(args) -> int:
                                "would mean other behaviours")
             cfg = {**cfg, "transitions": args.transitions}
         env = make_env(cfg, {"held-out": "eval", "all": "all"}[args.starts], seed=args.seed)
+        if args.search_iterations and args.sampled:
+            raise CliError("--sampled: the search picks one action per step; drive with the policy's own "
+                           "Gaussian without --search-iterations")
         if args.search_iterations:
             from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
             policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations,
                                                                           objective=args.search_objective,
                                                                           horizon=args.search_horizon)))
-        res = evaluate(policy, env, args.episodes)
+        torch.manual_seed(args.seed)  # the sampled actions of --sampled
+        res = evaluate(policy, env, args.episodes, deterministic=not args.sampled)
         rows.append({"skill": name or cfg.get("clip") or cfg["controller"], "clip": cfg.get("clip", ""),
-                     "controller": cfg["controller"], "checkpoint": str(path), **res})
+                     "controller": cfg["controller"], "checkpoint": str(path),
+                     "actions": "sampled" if args.sampled else "mean", **res})
     if args.json:
         print(json.dumps(rows if args.zoo else rows[0], indent=2))
     else:
@@ -552,6 +557,10 @@ def build_parser() -> argparse.ArgumentParser:
     ell.add_argument("--search-horizon", type=int, default=1, help="steps each candidate is scored over (refine-ll's --horizon)")
     ell.add_argument("--search-objective", choices=SEARCH_OBJECTIVES, default="reward",
                      help="what that search maximises (refine-ll's --objective)")
+    ell.add_argument("--sampled", action="store_true",
+                     help="drive with actions sampled from the policy's own Gaussian (its fixed σ, 0.1) instead "
+                          "of its mean action: how well the skill recovers from the perturbations RL trained it "
+                          "under (seeded by --seed)")
     ell.add_argument("--seed", type=int, default=0)
     ell.add_argument("--json", action="store_true")
     ell.set_defaults(func=cmd_eval_ll)

@@ -203,6 +203,21 @@ def test_eval_ll_json(skill_runs, capsys):
     assert json.loads(capsys.readouterr().out)["start_frames"] == sorted(int(f) for f in every)
 
 
+def test_eval_ll_sampled_drives_with_the_policys_gaussian_seeded(capsys):
+    def run(*extra):
+        assert main(["eval-ll", "hvc_core/data/skills/run.pt", "--episodes", "2", "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)
+    mean, sampled, again, other = run(), run("--sampled"), run("--sampled"), run("--sampled", "--seed", "1")
+    assert mean["actions"] == "mean" and sampled["actions"] == "sampled"
+    assert sampled["start_frames"] == mean["start_frames"]  # the same starts, other actions
+    assert sampled["mean_reward"] == again["mean_reward"]  # seeded
+    assert sampled["mean_reward"] != mean["mean_reward"] and sampled["mean_reward"] != other["mean_reward"]
+    # σ = 0.1 on every joint target costs tracking reward against the mean action
+    assert sampled["mean_reward"] < mean["mean_reward"]
+    assert main(["eval-ll", "hvc_core/data/skills/run.pt", "--sampled", "--search-iterations", "1"]) == 2
+    assert "--sampled" in capsys.readouterr().err
+
+
 def test_eval_ll_missing_checkpoint(tmp_path, capsys):
     assert main(["eval-ll", str(tmp_path / "nothing.pt")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
