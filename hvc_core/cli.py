@@ -552,8 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "iterations per step (slow: the score of refine-ll's expert, not of the policy alone)")
     ell.add_argument("--starts", choices=["held-out", "all"], default="held-out",
                      help="start times to evaluate from: the held-out ones (default, where the targets are "
-                          "measured) or every one, training starts included; with --episodes at least their "
-                          "number, each once")
+                          "measured) or every one, training starts included; with --episodes equal to their "
+                          "number, each once (more episodes go round them again)")
     ell.add_argument("--search-horizon", type=int, default=1, help="steps each candidate is scored over (refine-ll's --horizon)")
     ell.add_argument("--search-objective", choices=SEARCH_OBJECTIVES, default="reward",
                      help="what that search maximises (refine-ll's --objective)")
