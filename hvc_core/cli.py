@@ -531,6 +531,15 @@ def build_parser() -> argparse.ArgumentParser:
     rll.add_argument("--batch-size", type=int, help="regression minibatch size (default 128)")
     rll.add_argument("--lr", type=float, help="Adam step size of the regression (default 1e-4)")
     rll.add_argument("--driver-noise", type=float, help="noise on the policy's mean action while it drives (default 0.02)")
+    rll.add_argument("--anchor-weight", type=float,
+                     help="weight of the anchor term (default 0: none): the regression also fits the anchor "
+                          "policy's mean action on states reached driving with the RL noise σ, keeping its "
+                          "recovery from perturbations")
+    rll.add_argument("--anchor", help="the anchor policy's checkpoint (default: the source skill), e.g. the "
+                                      "skill's RL policy when refining a refined one")
+    rll.add_argument("--anchor-steps", type=int, help="perturbed states added to the anchor's per iteration (default 800)")
+    rll.add_argument("--labels-from", help="a refine run (or checkpoint) of the same skill, objective and horizon "
+                                           "whose search labels start this run's aggregate")
     rll.add_argument("--actors", type=int, help="labellers sharing each iteration's driving and labelling "
                      "(default 1, in process; more run as Ray actors)")
     rll.add_argument("--ray-address", help="join an existing Ray cluster instead of starting a local one")

@@ -322,3 +322,68 @@ def test_the_cli_offers_exactly_the_search_objectives():
     from hvc_core.cli import SEARCH_OBJECTIVES
     from hvc_core.skills.refine import OBJECTIVES
     assert set(SEARCH_OBJECTIVES) == OBJECTIVES and len(SEARCH_OBJECTIVES) == len(OBJECTIVES)
+
+
+@pytest.mark.parametrize("weight, expected", [(0.0, 0.5), (1.0, 0.0), (3.0, -0.25)])
+def test_regress_with_an_anchor_fits_the_weighted_mean_of_labels_and_anchor(weight, expected):
+    """Labels +0.5 and anchor actions −0.5 on the same states: the least-squares fit of
+    (p − 0.5)² + w·(p + 0.5)² is p = (0.5 − 0.5·w) / (1 + w)."""
+    torch.manual_seed(0)
+    policy = GaussianPolicy(4, 2, (16,))
+    obs = np.random.default_rng(1).normal(size=(32, 4)).astype(np.float32)
+    labels, anchored = np.full((32, 2), 0.5, np.float32), np.full((32, 2), -0.5, np.float32)
+    regress(policy, torch.optim.Adam(policy.parameters(), lr=1e-2), obs, labels, 1500, 32,
+            torch.Generator().manual_seed(0), (obs, anchored, weight))
+    with torch.no_grad():
+        np.testing.assert_allclose(policy(torch.as_tensor(obs)).numpy(), expected, atol=0.02)
+
+
+def test_perturbed_states_are_the_drivers_seeded_noisy_path(stand):
+    from hvc_core.skills.refine import perturbed_states
+    policy, env = stand
+    env.start_frames = np.array([10])
+    clean = perturbed_states(policy, env, 6, 0.0, np.random.default_rng(0))
+    env.reset(start_frame=10)
+    by_hand = [env.observation()]
+    for _ in range(5):
+        with torch.no_grad():
+            by_hand.append(env.step(policy(torch.as_tensor(by_hand[-1])).numpy()).observation)
+    np.testing.assert_allclose(clean, np.array(by_hand), atol=1e-6)
+    noisy = perturbed_states(policy, env, 6, 0.1, np.random.default_rng(0))
+    again = perturbed_states(policy, env, 6, 0.1, np.random.default_rng(0))
+    np.testing.assert_array_equal(noisy, again)
+    assert noisy.shape == clean.shape and np.allclose(noisy[0], clean[0]) and not np.allclose(noisy[1:], clean[1:])
+    env.start_frames = make_env(load_policy(STAND)[1], "train").start_frames
+
+
+def test_refine_ll_with_an_anchor_and_labels_from_another_run(tmp_path, capsys):
+    tiny = ["--steps-per-iteration", "8", "--search-iterations", "1", "--updates-per-iteration", "5",
+            "--eval-episodes", "1", "--serial"]
+    first = tmp_path / "first"
+    assert main(["refine-ll", str(STAND), "--run", str(first), "--iterations", "1", *tiny]) == 0
+    theirs = torch.load(sorted((first / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)["refine"]
+    run = tmp_path / "anchored"
+    anchored = ["--anchor-weight", "1", "--anchor-steps", "10", "--labels-from", str(first)]
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--iterations", "1", *tiny, *anchored]) == 0
+    data = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)["refine"]
+    # the aggregate starts with the other run's labels, then this iteration's 8
+    assert data["obs"].shape[0] == 16
+    np.testing.assert_array_equal(data["obs"][:8].numpy(), theirs["obs"].numpy())
+    # first iteration: 10 perturbed states from the policy and 10 from the anchor (the source),
+    # each labelled with the anchor's mean action
+    assert data["anchor_obs"].shape[0] == 20 and data["history"][-1]["anchor_states"] == 20
+    anchor = load_policy(STAND)[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(anchor(data["anchor_obs"]).numpy(), data["anchor_act"].numpy(), atol=1e-6)
+    assert main(["refine-ll", str(STAND), "--run", str(run), "--resume", "--iterations", "2", *tiny, *anchored]) == 0
+    last = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)["refine"]
+    assert last["anchor_obs"].shape[0] == 30  # the policy's 10 more; the aggregate kept
+    np.testing.assert_array_equal(last["anchor_obs"][:20].numpy(), data["anchor_obs"].numpy())
+    capsys.readouterr()
+    # labels searched for another objective are refused, the field named; so is another skill's anchor
+    assert main(["refine-ll", str(STAND), "--run", str(tmp_path / "other"), "--iterations", "1", *tiny,
+                 "--labels-from", str(first), "--objective", "heading_aligned"]) == 2
+    assert "refine.objective" in capsys.readouterr().err
+    assert main(["refine-ll", str(STAND), "--run", str(tmp_path / "other2"), "--iterations", "1", *tiny,
+                 "--anchor-weight", "1", "--anchor", str(ZOO_DIR / "run.pt")]) == 2
+    assert "anchor" in capsys.readouterr().err

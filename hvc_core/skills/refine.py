@@ -13,6 +13,11 @@ action plus a little noise), every state it visits is labelled with the searched
 and the policy regresses onto all labels so far, hundreds of small Adam steps per
 iteration so that it moves in small steps from what RL gave it.
 
+Labels that each correct the next step make a high-gain policy that falls once perturbed
+(README, "Robustness"). With an anchor the regression also fits the RL policy's own actions
+on states reached under the RL noise, so the refined policy keeps RL's recovery off its path
+while the search sharpens it on the path; `labels_from` reuses another run's search labels.
+
 Labelling (nearly all of the cost) is done by `Labeller`s, each with its own env, policy copy
 and search, that drive with the learner's latest parameters: one in process for
 `--actors 1`, otherwise Ray actors (a local Ray sized to the machine or a cluster by
@@ -57,11 +62,22 @@ class RefineConfig:
     batch_size: int = 128
     lr: float = 1e-4
     actors: int = 1  # labellers, each driving steps_per_iteration / actors env steps per iteration
+    # Anchor (0 = none): the regression also fits, with this weight, the mean action of an anchor
+    # policy (`anchor`, a checkpoint; "" = the source skill, typically its RL policy) on states
+    # reached driving with the RL noise σ, so that the policy keeps the anchor's recovery from
+    # perturbed states while the search labels sharpen it on its own path. Each iteration adds
+    # `anchor_steps` such states from the policy as it is; the first also from the anchor itself.
+    anchor_weight: float = 0.0
+    anchor: str = ""
+    anchor_steps: int = 800
+    # A refine run (or one of its checkpoints) whose search labels start the aggregate, so that
+    # labels already paid for are not searched again; same clip, objective and horizon.
+    labels_from: str = ""
     seed: int = 0
 
     def __post_init__(self):
         for name in ("iterations", "steps_per_iteration", "search_iterations", "horizon", "updates_per_iteration",
-                     "batch_size", "actors"):
+                     "batch_size", "actors", "anchor_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"refine config: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("fd_step", "lr"):
@@ -69,8 +85,9 @@ class RefineConfig:
                 raise ValueError(f"refine config: {name} must be positive, got {getattr(self, name)}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"refine config: objective must be one of {sorted(OBJECTIVES)}, got {self.objective!r}")
-        if self.driver_noise < 0:
-            raise ValueError(f"refine config: driver_noise must be non-negative, got {self.driver_noise}")
+        for name in ("driver_noise", "anchor_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"refine config: {name} must be non-negative, got {getattr(self, name)}")
 
 
 OBJECTIVES = {"reward", "heading_aligned", "heading_increment"}
@@ -144,19 +161,45 @@ def label_error(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor) ->
 
 
 def regress(policy: GaussianPolicy, opt: torch.optim.Optimizer, obs: np.ndarray, act: np.ndarray,
-            updates: int, batch_size: int, gen: torch.Generator) -> float:
+            updates: int, batch_size: int, gen: torch.Generator,
+            anchor: tuple[np.ndarray, np.ndarray, float] | None = None) -> float:
     """Minibatch least squares of the policy mean onto labelled actions (the log-likelihood of
-    a fixed-σ Gaussian, up to scale); returns the last minibatch's mean squared error per state."""
+    a fixed-σ Gaussian, up to scale); returns the last minibatch's mean squared error per state
+    (of the labels alone). With `anchor` (states, actions, weight), each update adds the weight
+    times the same error on an equal minibatch of the anchor's states and actions."""
     o = torch.as_tensor(obs, dtype=torch.float32)
     a = torch.as_tensor(act, dtype=torch.float32)
+    if anchor is not None:
+        ao, aa = torch.as_tensor(anchor[0], dtype=torch.float32), torch.as_tensor(anchor[1], dtype=torch.float32)
     loss = torch.tensor(0.0)
     for _ in range(updates):
         idx = torch.randint(len(o), (min(batch_size, len(o)),), generator=gen)
         loss = label_error(policy, o[idx], a[idx])
+        total = loss
+        if anchor is not None and len(ao):
+            j = torch.randint(len(ao), (min(batch_size, len(ao)),), generator=gen)
+            total = loss + anchor[2] * label_error(policy, ao[j], aa[j])
         opt.zero_grad()
-        loss.backward()
+        total.backward()
         opt.step()
     return float(loss.item())
+
+
+def perturbed_states(driver: GaussianPolicy, env, steps: int, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """States `driver` visits from the env's start frames with Gaussian noise σ on its mean
+    action (whole episodes, the last cut at `steps`): where the anchor's actions are fitted."""
+    states, n = [], 0
+    while n < steps:
+        obs = env.reset(start_frame=int(rng.choice(env.start_frames)))
+        while n < steps:
+            states.append(obs)
+            with torch.no_grad():
+                a = driver(torch.as_tensor(obs)).numpy()
+            res = env.step(a + sigma * rng.standard_normal(a.shape).astype(np.float32))
+            obs, n = res.observation, n + 1
+            if res.done:
+                break
+    return np.asarray(states, np.float32)
 
 
 def collect(policy: GaussianPolicy, env, expert: OneStepSearch, steps: int, noise: float,
@@ -292,6 +335,12 @@ class SkillRefiner:
         self.obs = np.zeros((0, self.obs_size), np.float32)
         self.act = np.zeros((0, self.action_size), np.float32)
         self.history: list[dict] = []
+        self.anchor_obs = np.zeros((0, self.obs_size), np.float32)
+        self.anchor_act = np.zeros((0, self.action_size), np.float32)
+        self.anchor_policy = self._anchor_policy() if cfg.anchor_weight > 0 else None
+        self.anchor_env = make_env(self.skill_cfg, "train", seed=cfg.seed + 7) if self.anchor_policy else None
+        if existing is None and cfg.labels_from:
+            self.obs, self.act = self._labels_from(cfg.labels_from)
         if existing is not None:
             data = existing[1]
             self.policy.load_state_dict(data["learner"]["policy"])
@@ -301,12 +350,62 @@ class SkillRefiner:
             self.counters.update(read_counters(data["counters"]))
             self.learner_steps = int(data["learner_steps"])
             self.obs, self.act = data["refine"]["obs"].numpy(), data["refine"]["act"].numpy()
+            if "anchor_obs" in data["refine"]:
+                self.anchor_obs = data["refine"]["anchor_obs"].numpy()
+                self.anchor_act = data["refine"]["anchor_act"].numpy()
             self.history = list(data["refine"]["history"])
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_dir / "config.json", {"kind": "refine", **self.skill_cfg,
                                                          "source": str(source), "refine": dataclasses.asdict(cfg)})
         self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
         self.labellers = LabellerPool(self.skill_cfg, self.obs_size, self.action_size, cfg, serial, ray_address)
+
+    def _anchor_policy(self) -> GaussianPolicy:
+        """The anchor of the regression: `cfg.anchor`, or the source skill; the same skill's policy."""
+        from hvc_core.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+        from hvc_core.skills.tracker import policy_from_checkpoint
+        path = resolve_checkpoint(self.cfg.anchor) if self.cfg.anchor else self.source_path
+        data = load_checkpoint(path)
+        policy, cfg = policy_from_checkpoint(data, path)
+        mine = (self.skill_cfg.get("controller"), self.skill_cfg.get("clip"), self.obs_size, self.action_size)
+        theirs = (cfg.get("controller"), cfg.get("clip"), int(data["obs_size"]), int(data["action_size"]))
+        if mine != theirs:
+            raise CheckpointError(f"{path}: anchor is a (controller, clip, obs size, action size) {theirs} skill, "
+                                  f"expected {mine} as refined")
+        policy.requires_grad_(False)
+        return policy
+
+    def _labels_from(self, target: str) -> tuple[np.ndarray, np.ndarray]:
+        """The search labels aggregated by another refine run (or one of its checkpoints) of the
+        same skill, labelled by the same objective and horizon."""
+        from hvc_core.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+        path = resolve_checkpoint(target)
+        data = load_checkpoint(path)
+        if "refine" not in data:
+            raise CheckpointError(f"{path}: labels_from: not a refine-ll checkpoint (no 'refine' labels)")
+        run_config = path.parent.parent / "config.json"
+        if not run_config.is_file():
+            raise CheckpointError(f"{path}: labels_from: no {run_config.name} beside its checkpoints folder")
+        theirs = json.loads(run_config.read_text())
+        written = {**dataclasses.asdict(RefineConfig()), **theirs.get("refine", {})}
+        diffs = [f"refine.{k}" for k in ("objective", "horizon") if written[k] != getattr(self.cfg, k)]
+        diffs += [k for k in ("controller", "clip") if theirs.get(k) != self.skill_cfg.get(k)]
+        if diffs or data["refine"]["obs"].shape[1] != self.obs_size:
+            raise CheckpointError(f"{path}: labels_from: its labels differ from this run's in "
+                                  f"{diffs or ['obs size']}")
+        return data["refine"]["obs"].numpy(), data["refine"]["act"].numpy()
+
+    def _add_anchor_states(self, iteration: int) -> None:
+        """This iteration's perturbed states (`perturbed_states` with the policy's own σ), from the
+        policy and, in the first iteration, from the anchor too, labelled with the anchor's mean."""
+        rng = np.random.default_rng([self.cfg.seed, iteration, 7])
+        drivers = [self.policy] + ([self.anchor_policy] if iteration == 0 else [])
+        states = np.concatenate([perturbed_states(d, self.anchor_env, self.cfg.anchor_steps, self.policy.sigma, rng)
+                                 for d in drivers])
+        with torch.no_grad():
+            actions = self.anchor_policy(torch.as_tensor(states)).numpy()
+        self.anchor_obs = np.concatenate([self.anchor_obs, states])
+        self.anchor_act = np.concatenate([self.anchor_act, actions])
 
     def _say(self, msg: str) -> None:
         if self.progress:
@@ -327,6 +426,8 @@ class SkillRefiner:
         payload = {"learner": learner, "counters": dict(self.counters), "obs_size": self.obs_size,
                    "action_size": self.action_size, "learner_steps": self.learner_steps,
                    "refine": {"obs": torch.from_numpy(self.obs), "act": torch.from_numpy(self.act),
+                              "anchor_obs": torch.from_numpy(self.anchor_obs),
+                              "anchor_act": torch.from_numpy(self.anchor_act),
                               "optimizer": self.opt.state_dict(), "history": self.history}}
         return save_checkpoint(self.run_dir, self.learner_steps, payload, self.skill_cfg, keep=self.cfg.iterations + 1)
 
@@ -346,9 +447,19 @@ class SkillRefiner:
             labelled = self.labellers.label(params, cfg.steps_per_iteration, it)
             obs, act, stats = labelled["obs"], labelled["act"], labelled["stats"]
             self.obs, self.act = np.concatenate([self.obs, obs]), np.concatenate([self.act, act])
+            anchor = None
+            if self.anchor_policy is not None:
+                self._add_anchor_states(it)
+                anchor = (self.anchor_obs, self.anchor_act, cfg.anchor_weight)
             with torch.no_grad():  # how far the policy is from the labels before this iteration's fit
                 before = float(label_error(self.policy, torch.as_tensor(self.obs), torch.as_tensor(self.act)))
-            loss = regress(self.policy, self.opt, self.obs, self.act, cfg.updates_per_iteration, cfg.batch_size, gen)
+            loss = regress(self.policy, self.opt, self.obs, self.act, cfg.updates_per_iteration, cfg.batch_size, gen,
+                           anchor)
+            if anchor is not None:
+                with torch.no_grad():
+                    stats = {**stats, "anchor_states": len(self.anchor_obs),
+                             "anchor_loss": float(label_error(self.policy, torch.as_tensor(self.anchor_obs),
+                                                              torch.as_tensor(self.anchor_act)))}
             self.learner_steps += cfg.updates_per_iteration * cfg.batch_size
             self.counters["env_steps"] += len(obs)
             self.counters["search_env_steps"] += labelled["search_env_steps"]
