@@ -372,6 +372,8 @@ def test_refine_ll_with_an_anchor_and_labels_from_another_run(tmp_path, capsys):
     # first iteration: 10 perturbed states from the policy and 10 from the anchor (the source),
     # each labelled with the anchor's mean action
     assert data["anchor_obs"].shape[0] == 20 and data["history"][-1]["anchor_states"] == 20
+    counters = torch.load(sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)["counters"]
+    assert counters["anchor_env_steps"] == 20  # the perturbed rollouts are counted apart from the labelled steps
     anchor = load_policy(STAND)[0]
     with torch.no_grad():
         np.testing.assert_allclose(anchor(data["anchor_obs"]).numpy(), data["anchor_act"].numpy(), atol=1e-6)

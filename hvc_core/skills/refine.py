@@ -406,6 +406,7 @@ class SkillRefiner:
             actions = self.anchor_policy(torch.as_tensor(states)).numpy()
         self.anchor_obs = np.concatenate([self.anchor_obs, states])
         self.anchor_act = np.concatenate([self.anchor_act, actions])
+        self.counters["anchor_env_steps"] = self.counters.get("anchor_env_steps", 0) + len(states)
 
     def _say(self, msg: str) -> None:
         if self.progress:
