@@ -338,7 +338,7 @@ class SkillRefiner:
         self.anchor_obs = np.zeros((0, self.obs_size), np.float32)
         self.anchor_act = np.zeros((0, self.action_size), np.float32)
         self.anchor_policy = self._anchor_policy() if cfg.anchor_weight > 0 else None
-        self.anchor_env = make_env(self.skill_cfg, "train", seed=cfg.seed + 7) if self.anchor_policy else None
+        self.anchor_env = make_env(self.skill_cfg, "train", seed=cfg.seed + 7) if self.anchor_policy is not None else None
         if existing is None and cfg.labels_from:
             self.obs, self.act = self._labels_from(cfg.labels_from)
         if existing is not None:
