@@ -92,6 +92,12 @@ class RefineConfig:
 
 OBJECTIVES = {"reward", "heading_aligned", "heading_increment"}
 
+def written_refine_config(run_config: dict) -> dict:
+    """The refine config a run was written with, from its config.json: a field it lacks was
+    added since, so the run ran with that field's default."""
+    return {**dataclasses.asdict(RefineConfig()), **run_config.get("refine", {})}
+
+
 # What may change on --resume: the budget, how hard the policy is fitted to the labels and
 # how many labellers share the driving, not how states are labelled (every iteration records
 # the fit and the labellers it used).
@@ -313,8 +319,7 @@ class SkillRefiner:
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:
             saved = json.loads((self.run_dir / "config.json").read_text())
-            # a field the run's config lacks was added since: the run was written with its default
-            written = {**dataclasses.asdict(RefineConfig()), **saved["refine"]}
+            written = written_refine_config(saved)
             diffs = [k for k in config_differences(written, dataclasses.asdict(cfg))
                      if k not in RESUMABLE_CHANGES]
             if diffs:
@@ -387,7 +392,7 @@ class SkillRefiner:
         if not run_config.is_file():
             raise CheckpointError(f"{path}: labels_from: no {run_config.name} beside its checkpoints folder")
         theirs = json.loads(run_config.read_text())
-        written = {**dataclasses.asdict(RefineConfig()), **theirs.get("refine", {})}
+        written = written_refine_config(theirs)
         diffs = [f"refine.{k}" for k in ("objective", "horizon") if written[k] != getattr(self.cfg, k)]
         diffs += [k for k in ("controller", "clip") if theirs.get(k) != self.skill_cfg.get(k)]
         if diffs or data["refine"]["obs"].shape[1] != self.obs_size:
