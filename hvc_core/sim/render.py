@@ -93,3 +93,69 @@ def tracking_camera(model: mujoco.MjModel, width: int = 320, height: int = 240) 
     cam.trackbodyid = 1
     cam.distance, cam.elevation, cam.azimuth = 4.0, -15.0, 135.0
     return Camera(model, cam, width, height, fast=False)
+
+
+def _texture_signature(model: mujoco.MjModel) -> tuple:
+    """What a GL context holds of a model: its textures and meshes (sizes and a checksum)."""
+    import zlib
+    return (model.ntex, tuple(model.tex_width), tuple(model.tex_height), zlib.crc32(model.tex_data.tobytes()),
+            model.nmesh, model.nmeshvert, model.nhfield, model.nskin)
+
+
+def _rebind(self, model: mujoco.MjModel, camera: int | str | None = None) -> None:
+    """Point this camera at another compiled model of the same scene assets (a new arena
+    layout): the GL context is kept, and its textures too when the model's are the same, so
+    that a new episode's layout costs no texture upload (forage: 0.8 s otherwise)."""
+    r = self.renderer
+    old_sig = _texture_signature(self.model)
+    self.model = model
+    r._model = model
+    r._scene = mujoco.MjvScene(model=model, maxgeom=r._scene.maxgeom)
+    if camera is not None:
+        self.camera = camera
+    if _texture_signature(model) != old_sig:
+        r._gl_context.make_current()
+        with _visual_quality(model, **(FAST_QUALITY if self.fast else {})):
+            r._mjr_context.free()
+            r._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, r._mjr_context)
+
+
+def _render_depth(self, data: mujoco.MjData) -> np.ndarray:
+    """(height, width) float32 metric depth (distance along the optical axis, metres)."""
+    r = self.renderer
+    r.enable_depth_rendering()
+    try:
+        return self.render(data)
+    finally:
+        r.disable_depth_rendering()
+
+
+Camera.rebind = _rebind
+Camera.render_depth = _render_depth
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: int, width: int, height: int) -> dict:
+    """Pinhole intrinsics of a MuJoCo camera at an image size: fx = fy = (h/2)/tan(fovy/2),
+    principal point at the image centre (pixel centres at i + 0.5)."""
+    fovy = np.deg2rad(model.cam_fovy[camera])
+    f = 0.5 * height / np.tan(0.5 * fovy)
+    return {"fx": float(f), "fy": float(f), "cx": width / 2.0, "cy": height / 2.0, "width": width, "height": height,
+            "fovy_deg": float(model.cam_fovy[camera])}
+
+
+def camera_pose(data: mujoco.MjData, camera: int) -> dict:
+    """World position and rotation (columns: camera x right, y up, z backwards; it looks
+    along −z) of a camera now."""
+    return {"position": data.cam_xpos[camera].copy(), "rotation": data.cam_xmat[camera].reshape(3, 3).copy()}
+
+
+def depth_to_points(depth: np.ndarray, intrinsics: dict, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Back-project a metric depth image to world points (h·w, 3), row-major, image row 0 at
+    the top."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    x = (u - intrinsics["cx"]) / intrinsics["fx"] * depth
+    y = -(v - intrinsics["cy"]) / intrinsics["fy"] * depth
+    cam = np.stack([x, y, -depth], axis=-1).reshape(-1, 3)
+    return cam @ rotation.T + position

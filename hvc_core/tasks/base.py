@@ -1,0 +1,217 @@
+"""A task and the control-step environment that runs it on hvc's fast path.
+
+A `Task` (one small class per task, after dm_control's composer) takes its definition from
+dm_control's `basic_cmu_2019`: the composer task object built there gives the arena, the
+props and their random distributions (`initialize_episode_mjcf`), so hvc's MJCF is
+dm_control's. What happens while stepping — rewards, terminations, target activation — is
+the hvc task's own NumPy code over the raw model and data, tested equal to dm_control's
+(tests/test_tasks_parity.py).
+
+`TaskEnv` puts a task, a body and (for the vision tasks) the 64×64 egocentric camera
+together: `reset(seed)` lays out a new arena (recompiling only when the layout changed the
+model; the camera's GL context and textures are reused), places the body in its start
+state, and `step(action)` is one control step.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from hvc_core.sim.humanoid import CONTROL_TIMESTEP, PHYSICS_TIMESTEP
+from hvc_core.tasks.bodies import Body, BodySim
+from hvc_core.tasks.starts import StartStates
+
+
+@dataclasses.dataclass
+class TaskStep:
+    observation: dict
+    reward: float
+    terminated: bool  # a disallowed contact (a fall) or the task's own end (all balls found)
+    truncated: bool  # the time limit
+
+
+class Task:
+    """One task: its dm_control definition, and its rewards and terminations in NumPy."""
+
+    name = ""
+    vision = False
+    time_limit = 30.0  # seconds
+    recompile_each_episode = True  # the layout changes the model (walls, platforms, mazes)
+    substeps_matter = False  # a prop reacts after every physics step (target spheres)
+    measure_name = ""
+
+    def definition(self, walker):
+        """The dm_control composer task of basic_cmu_2019 for this walker."""
+        raise NotImplementedError
+
+    def regenerate(self, definition, rs: np.random.RandomState) -> None:
+        """A new arena layout in the definition's MJCF (dm_control's own distributions)."""
+        definition.initialize_episode_mjcf(rs)
+
+    def bind(self, definition, model: mujoco.MjModel, body: BodySim) -> None:
+        """Index tables of this layout's compiled model."""
+        self.body = body
+        self.ground_geom_mask = np.zeros(model.ngeom, bool)
+        for g in definition.root_entity.ground_geoms if hasattr(definition.root_entity, "ground_geoms") else ():
+            self.ground_geom_mask[_geom_id(model, g)] = True
+
+    def spawn(self, definition, rs: np.random.RandomState, data: mujoco.MjData) -> tuple[np.ndarray, float | None]:
+        """Where the body starts this episode: position (x, y, z offset) and yaw (or None)."""
+        raise NotImplementedError
+
+    def initialize_episode(self, data: mujoco.MjData) -> None:
+        """Reset the task's own state once the body is placed."""
+
+    def substep(self, data: mujoco.MjData) -> None:
+        """After every physics step (only called when `substeps_matter`)."""
+
+    def disallowed_contact(self, data: mujoco.MjData) -> bool:
+        """A walker geom other than the feet touches the ground (dm_control's rule)."""
+        n = data.ncon
+        if n == 0:
+            return False
+        g = data.contact.geom[:n]
+        a, b = self.body.nonfoot_geom_mask, self.ground_geom_mask
+        return bool(np.any((a[g[:, 0]] & b[g[:, 1]]) | (b[g[:, 0]] & a[g[:, 1]])))
+
+    def after_step(self, data: mujoco.MjData) -> bool:
+        """Whether the episode ends with this step (a fall); called before `reward`."""
+        return self.disallowed_contact(data)
+
+    def reward(self, data: mujoco.MjData) -> float:
+        raise NotImplementedError
+
+    def observation(self, data: mujoco.MjData) -> dict:
+        """Task observations beyond proprioception and the camera."""
+        return {}
+
+    def measure(self, data: mujoco.MjData) -> float:
+        """The task's own measure of an episode so far (`measure_name`)."""
+        raise NotImplementedError
+
+
+def _geom_id(model: mujoco.MjModel, element) -> int:
+    name = element.full_identifier
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+    if i < 0:
+        raise KeyError(f"compiled model has no geom {name!r}")
+    return i
+
+
+def compile_mjcf(root) -> mujoco.MjModel:
+    """Compile a dm_control MJCF root with the SPEC's physics time step."""
+    from dm_control import mjcf
+    root.option.timestep = PHYSICS_TIMESTEP
+    return mjcf.Physics.from_mjcf_model(root).model.ptr
+
+
+class TaskEnv:
+    """A task driven at the control step (0.03 s) by one body, observations as NumPy.
+
+    Observation dict: `proprioception` always; the task's own (`target` for go-to-target);
+    `egocentric` (64×64×3 uint8) when vision is on; `depth` (64×64 float32, metres) when
+    asked for. `camera()` gives the intrinsics and the pose of the camera now."""
+
+    def __init__(self, task: Task, body: str = "humanoid", vision: bool | None = None, depth: bool = False,
+                 start: str = "reference", start_clips: tuple[str, ...] | None = None, image_size: int = 64,
+                 seed: int = 0, definition=None):
+        self.task, self.body = task, Body(body)
+        self.vision = task.vision if vision is None else vision
+        self.depth = depth
+        self.image_size = image_size
+        self.starts = StartStates(start, body, start_clips)
+        self.definition = definition if definition is not None else task.definition(self.body.build_walker())
+        self.rs = np.random.RandomState(seed)
+        self.model: mujoco.MjModel | None = None
+        self.sim: BodySim | None = None
+        self.camera_renderer = None
+        self.steps = 0
+        self.max_steps = int(round(task.time_limit / CONTROL_TIMESTEP))
+
+    # --- layout ----------------------------------------------------------------------------
+    def _compile(self) -> None:
+        self.model = compile_mjcf(self.definition.root_entity.mjcf_model)
+        self.sim = self.body.bind(self.model)
+        self.task.bind(self.definition, self.model, self.sim)
+        if self.vision or self.depth:
+            from hvc_core.sim.render import egocentric_camera
+            if self.camera_renderer is None:
+                self.camera_renderer = egocentric_camera(self.model, self.sim.camera, self.image_size)
+            else:
+                self.camera_renderer.rebind(self.model, self.sim.camera)
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self.sim.data
+
+    def reset(self, seed: int | None = None, regenerate: bool = True) -> dict:
+        """A new episode: a new layout (unless `regenerate` is False: the definition's current
+        MJCF as it is, e.g. one laid out by dm_control), then the start state."""
+        if seed is not None:
+            self.rs = np.random.RandomState(seed)
+        if regenerate:
+            self.task.regenerate(self.definition, self.rs)
+        if self.model is None or not regenerate or self.task.recompile_each_episode:
+            self._compile()
+        else:  # the layout lives in model parameters (go-to-target's target): no recompile
+            self.task.bind(self.definition, self.model, self.sim)
+        qpos, qvel = self.starts.sample(self.rs, self.model, self.sim)
+        self.sim.set_state(qpos, qvel)
+        position, yaw = self.task.spawn(self.definition, self.rs, self.data)
+        qpos, qvel = self.starts.placed(self.model, self.sim, self.data.qpos.copy(), self.data.qvel.copy(), position, yaw)
+        self.sim.set_state(qpos, qvel)
+        self.task.initialize_episode(self.data)
+        self.steps = 0
+        return self.observation()
+
+    def set_physics_state(self, qpos, qvel, act=None, ctrl=None, warmstart=None) -> dict:
+        """Put the simulator in a given state exactly (parity tests, re-simulation)."""
+        d = self.data
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        if act is not None:
+            d.act[:] = act
+        if ctrl is not None:
+            d.ctrl[:] = ctrl
+        if warmstart is not None:
+            d.qacc_warmstart[:] = warmstart
+        mujoco.mj_forward(self.model, d)
+        self.task.initialize_episode(d)
+        return self.observation()
+
+    # --- stepping --------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> TaskStep:
+        hook = self.task.substep if self.task.substeps_matter else None
+        self.sim.step(action, hook)
+        self.steps += 1
+        fell = self.task.after_step(self.data)
+        reward = self.task.reward(self.data)
+        terminated = fell or self.task_done()
+        truncated = not terminated and self.steps >= self.max_steps
+        return TaskStep(self.observation(), float(reward), bool(terminated), bool(truncated))
+
+    def task_done(self) -> bool:
+        return bool(getattr(self.task, "done", lambda: False)())
+
+    def observation(self) -> dict:
+        obs = {"proprioception": self.sim.proprioception(), **self.task.observation(self.data)}
+        if self.vision:
+            obs["egocentric"] = self.camera_renderer.render(self.data).copy()
+        if self.depth:
+            obs["depth"] = self.camera_renderer.render_depth(self.data).copy()
+        return obs
+
+    def camera(self) -> dict:
+        """Intrinsics (pinhole, pixels) and world pose of the egocentric camera now."""
+        from hvc_core.sim.render import camera_intrinsics, camera_pose
+        return {"intrinsics": camera_intrinsics(self.model, self.sim.camera, self.image_size, self.image_size),
+                **camera_pose(self.data, self.sim.camera)}
+
+    def measure(self) -> float:
+        return float(self.task.measure(self.data))
+
+    def close(self) -> None:
+        if self.camera_renderer is not None:
+            self.camera_renderer.close()
+            self.camera_renderer = None

@@ -1,0 +1,68 @@
+"""walls and gaps (SPEC §6): dm_control's `RunThroughCorridor` as basic_cmu_2019 builds it.
+
+A 10 m wide, 100 m long corridor, the walker spawned at x = 0.5 facing down it; reward
+max(0, 1 − |v_x − 3| / 3) for the root subtree's forward velocity v_x (dm_control's
+`tolerance` with bounds (3, 3), margin 3, linear); the episode ends when a walker geom
+other than the feet touches the ground, when an end effector drops below −0.5 m (into a
+gap) or after 30 s. Walls: a wall every 4 m, 1–7 m wide, 3 m high, on alternating sides.
+Gaps: platforms 0.3–2.5 m long separated by gaps of 0.5–1.25 m. Both with 64×64 vision.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hvc_core.tasks.base import Task
+
+
+class RunThroughCorridor(Task):
+    vision = True
+    time_limit = 30.0
+    measure_name = "mean_distance_m"
+    target_velocity = 3.0
+    terminate_at_height = -0.5
+    spawn_x = 0.5
+
+    def arena(self):
+        raise NotImplementedError
+
+    def definition(self, walker):
+        from dm_control.locomotion.tasks import corridors as corr_tasks
+        return corr_tasks.RunThroughCorridor(walker=walker, arena=self.arena(), walker_spawn_position=(0.5, 0, 0),
+                                             target_velocity=3.0, physics_timestep=0.005, control_timestep=0.03)
+
+    def spawn(self, definition, rs, data):
+        return np.array([self.spawn_x, 0.0, 0.0]), None
+
+    def after_step(self, data):
+        if self.disallowed_contact(data):
+            return True
+        return bool(np.any(data.xpos[self.body.end_effector_bodies, 2] < self.terminate_at_height))
+
+    def reward(self, data):
+        v = data.subtree_linvel[self.body.root_body, 0]
+        return max(0.0, 1.0 - abs(v - self.target_velocity) / self.target_velocity)
+
+    def measure(self, data):
+        """Distance travelled down the corridor (root x minus the spawn's), metres."""
+        return float(data.xpos[self.body.root_body, 0] - self.spawn_x)
+
+
+class Walls(RunThroughCorridor):
+    name = "walls"
+
+    def arena(self):
+        from dm_control.composer.variation import distributions
+        from dm_control.locomotion.arenas import corridors as corr_arenas
+        return corr_arenas.WallsCorridor(wall_gap=4.0, wall_width=distributions.Uniform(1, 7), wall_height=3.0,
+                                         corridor_width=10, corridor_length=100, include_initial_padding=False)
+
+
+class Gaps(RunThroughCorridor):
+    name = "gaps"
+
+    def arena(self):
+        from dm_control.composer.variation import distributions
+        from dm_control.locomotion.arenas import corridors as corr_arenas
+        return corr_arenas.GapsCorridor(platform_length=distributions.Uniform(0.3, 2.5),
+                                        gap_length=distributions.Uniform(0.5, 1.25), corridor_width=10,
+                                        corridor_length=100)
