@@ -38,6 +38,8 @@ class StartStates:
         self.body = body
         self.clips = tuple(clips or DEFAULT_START_CLIPS)
         self._frames = None  # (qpos, qvel) of every frame of the start clips
+        self.last: tuple[str, int] = ("", 0)  # the clip and frame of the last reference start
+        self.last_frames = 0  # that clip's frame count
 
     def _reference_frames(self):
         if self._frames is None:
@@ -52,6 +54,7 @@ class StartStates:
     def sample(self, rs: np.random.RandomState, model, sim) -> tuple[np.ndarray, np.ndarray]:
         """Full-model (qpos, qvel) with the body in its start state at the origin."""
         qpos, qvel = model.qpos0.copy(), np.zeros(model.nv)
+        self.last, self.last_frames = ("", 0), 0
         if self.body != "humanoid":
             return qpos, qvel
         h = sim.humanoid
@@ -60,8 +63,10 @@ class StartStates:
             qpos[root_q] = np.r_[UPRIGHT_POS, _unit(UPRIGHT_QUAT)]
             return qpos, qvel
         frames = self._reference_frames()
-        clip_q, clip_v = frames[rs.randint(len(frames))]
+        c = rs.randint(len(frames))
+        clip_q, clip_v = frames[c]
         k = rs.randint(len(clip_q))
+        self.last, self.last_frames = (self.clips[c], int(k)), len(clip_q)
         qpos[root_q], qvel[root_v] = clip_q[k, :7], clip_v[k, :6]
         qpos[h.joint_qpos], qvel[h.joint_qvel] = clip_q[k, 7:], clip_v[k, 6:]
         return qpos, qvel
