@@ -30,6 +30,7 @@ class TaskStep:
     reward: float
     terminated: bool  # a disallowed contact (a fall) or the task's own end (all balls found)
     truncated: bool  # the time limit
+    fell: bool = False  # terminated by a disallowed contact (or a drop below the floor)
 
 
 class Task:
@@ -189,7 +190,7 @@ class TaskEnv:
         reward = self.task.reward(self.data)
         terminated = fell or self.task_done()
         truncated = not terminated and self.steps >= self.max_steps
-        return TaskStep(self.observation(), float(reward), bool(terminated), bool(truncated))
+        return TaskStep(self.observation(), float(reward), bool(terminated), bool(truncated), bool(fell))
 
     def task_done(self) -> bool:
         return bool(getattr(self.task, "done", lambda: False)())

@@ -9,6 +9,7 @@ Gaps: platforms 0.3–2.5 m long separated by gaps of 0.5–1.25 m. Both with 64
 """
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from hvc_core.tasks.base import Task
@@ -39,6 +40,7 @@ class RunThroughCorridor(Task):
         return bool(np.any(data.xpos[self.body.end_effector_bodies, 2] < self.terminate_at_height))
 
     def reward(self, data):
+        mujoco.mj_subtreeVel(self.body.model, data)  # not kept current by the split step
         v = data.subtree_linvel[self.body.root_body, 0]
         return max(0.0, 1.0 - abs(v - self.target_velocity) / self.target_velocity)
 

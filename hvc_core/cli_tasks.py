@@ -1,0 +1,99 @@
+"""The `hvc tasks …` and `hvc bench tasks` commands (kept beside cli.py, which wires them in)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def _check_names(args, CliError) -> None:
+    from hvc_core.highlevel.controllers import CONTROLLERS
+    from hvc_core.tasks import TASK_NAMES
+    if args.task not in TASK_NAMES:
+        raise CliError(f"--task {args.task}: unknown task (valid: {', '.join(TASK_NAMES)})")
+    if args.controller not in CONTROLLERS:
+        raise CliError(f"--controller {args.controller}: unknown controller (valid: {', '.join(CONTROLLERS)})")
+    if args.fragments and args.controller != "fragments":
+        raise CliError(f"--fragments is for --controller fragments, not {args.controller}")
+    if args.fragments and not Path(args.fragments).is_file():
+        raise CliError(f"--fragments {args.fragments}: no such fragment library")
+    if args.video and Path(args.video).suffix.lower() != ".mp4":
+        raise CliError(f"--video {args.video}: expected an .mp4 path")
+
+
+def task_rows() -> list[dict]:
+    from hvc_core.highlevel.controllers import CONTROLLERS
+    from hvc_core.tasks import TASK_NAMES, make_task
+    rows = []
+    for name in TASK_NAMES:
+        t = make_task(name)
+        rows.append({"task": name, "vision": t.vision, "time_limit_s": t.time_limit, "measure": t.measure_name,
+                     "bodies": ["humanoid", "ball"], "controllers": list(CONTROLLERS)})
+    return rows
+
+
+def cmd_tasks_list(args) -> int:
+    rows = task_rows()
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for r in rows:
+        print(f"{r['task']:<22} vision {'yes' if r['vision'] else 'no ':<4} {r['time_limit_s']:>4.0f} s  "
+              f"measure {r['measure']:<24} controllers {', '.join(r['controllers'])}")
+    return 0
+
+
+def make_cmd_tasks_play(CliError):
+    def cmd_tasks_play(args) -> int:
+        from hvc_core.highlevel.controllers import ActionError
+        from hvc_core.highlevel.play import play
+        _check_names(args, CliError)
+        try:
+            out = play(args.task, args.controller, episodes=args.episodes, seed=args.seed, fragments=args.fragments,
+                       video=args.video, progress=not args.json)
+        except (ValueError, KeyError, FileNotFoundError, ActionError) as e:
+            raise CliError(str(e).strip("'\"")) from None
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            for k, v in out.items():
+                print(f"{k:<24} {v}")
+        return 0
+    return cmd_tasks_play
+
+
+def cmd_bench_tasks(args) -> int:
+    from hvc_core.bench.tasks_bench import bench_tasks
+    out = bench_tasks(steps=args.steps, vision_steps=args.vision_steps, tasks=args.tasks)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in out["rows"]:
+            print(f"{r['task']:<22} {r['controller']:<10} hvc {r['hvc_steps_per_s']:8.1f}/s  "
+                  f"dm_control {r['dmc_steps_per_s']:7.1f}/s  ratio {r['ratio_vs_dmc']:.1f}")
+    return 0
+
+
+def add_parsers(sub, bsub, CliError) -> None:
+    """`hvc tasks list|play` under `sub`, `hvc bench tasks` under `bsub`."""
+    from hvc_core.highlevel.controllers import CONTROLLERS
+    tasks = sub.add_parser("tasks", help="the paper's five tasks: list them, watch a random high level play them")
+    tsub = tasks.add_subparsers(dest="tasks_command", required=True)
+    tl = tsub.add_parser("list", help="the tasks, their vision, time limit, measure and controllers")
+    tl.add_argument("--json", action="store_true")
+    tl.set_defaults(func=cmd_tasks_list)
+    tp = tsub.add_parser("play", help="episodes of a uniform-random high level (the floor for trained agents)")
+    tp.add_argument("--task", required=True, help="go_to_target | walls | gaps | forage | heterogeneous_forage")
+    tp.add_argument("--controller", required=True, help=" | ".join(CONTROLLERS))
+    tp.add_argument("--fragments", default=None, help="fragment library (default hvc_core/data/fragments.json)")
+    tp.add_argument("--policy", choices=("random",), default="random", help="the high level (random)")
+    tp.add_argument("--episodes", type=int, default=10)
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--video", default=None, help="mp4 of the first episode: third-person | egocentric")
+    tp.add_argument("--json", action="store_true")
+    tp.set_defaults(func=make_cmd_tasks_play(CliError))
+    bt = bsub.add_parser("tasks", help="control steps/s of every task on hvc vs dm_control, same policy, resets included")
+    bt.add_argument("--steps", type=int, default=600, help="control steps per proprioceptive row")
+    bt.add_argument("--vision-steps", type=int, default=150, help="control steps per vision row (dm_control side)")
+    bt.add_argument("--tasks", nargs="*", default=None, help="a subset of the tasks")
+    bt.add_argument("--json", action="store_true")
+    bt.set_defaults(func=cmd_bench_tasks)

@@ -1,0 +1,74 @@
+"""Parity with dm_control (issue: tasks): for each task, dm_control's composer environment
+and hvc's TaskEnv, started from the same arena layout and physics state and driven by the
+same open-loop actions, give the same rewards and terminations. dm_control runs without
+its camera so that the test stays fast."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hvc_core.tasks import TASK_NAMES, TaskEnv, make_task
+
+
+def _actions(hvc, n: int, seed: int) -> np.ndarray:
+    """Hold the start pose with small smooth perturbations: the walker stays up for a while,
+    moves, and sometimes falls."""
+    rng = np.random.default_rng(seed)
+    h = hvc.sim.humanoid
+    hold = h.pose_to_ctrl(hvc.data.qpos[h.joint_qpos])
+    return np.clip(hold + np.cumsum(rng.normal(0, 0.02, (n, 56)), axis=0) * 0.3, -1, 1)
+
+
+def _pair(name: str, seed: int):
+    """dm_control's env (camera off) and hvc's on the very same task definition."""
+    from dm_control import composer
+    from hvc_core.tasks.bodies import Body
+    task = make_task(name)
+    walker = Body("humanoid").build_walker()
+    definition = task.definition(walker)
+    walker.observables.egocentric_camera.enabled = False
+    dmc = composer.Environment(task=definition, time_limit=task.time_limit, random_state=seed,
+                               strip_singleton_obs_buffer_dim=True)
+    hvc = TaskEnv(task, start="upright", vision=False, definition=definition)
+    return dmc, hvc, definition
+
+
+def _new_episode(dmc, hvc) -> None:
+    """dm_control lays out an episode; hvc adopts its MJCF and its physics state."""
+    dmc.reset()
+    hvc.reset(regenerate=False)
+    d = dmc.physics.data
+    hvc.set_physics_state(d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart)
+    hvc.data.time = d.time
+    assert np.array_equal(d.qpos, hvc.data.qpos)
+
+
+def _run(dmc, hvc, definition, total: int, seed: int):
+    """Episodes until `total` control steps: rewards and (step, fell) of every ending."""
+    r_d, r_h, ends_d, ends_h = [], [], [], []
+    steps = 0
+    while steps < total:
+        _new_episode(dmc, hvc)
+        for a in _actions(hvc, total - steps, seed + steps):
+            ts, res = dmc.step(a), hvc.step(a)
+            steps += 1
+            r_d.append(ts.reward)
+            r_h.append(res.reward)
+            if ts.last():
+                ends_d.append((steps, bool(definition._failure_termination)))
+            if res.terminated or res.truncated:
+                ends_h.append((steps, res.fell))
+            if ts.last() or res.terminated or res.truncated:
+                break
+    return np.array(r_d), np.array(r_h), ends_d, ends_h
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_same_rewards_and_terminations_as_dm_control(name):
+    dmc, hvc, definition = _pair(name, seed=3)
+    r_d, r_h, ends_d, ends_h = _run(dmc, hvc, definition, total=300, seed=1)
+    np.testing.assert_allclose(r_h, r_d, rtol=1e-9, atol=1e-9)
+    assert ends_h == ends_d
+    np.testing.assert_allclose(hvc.data.qpos, dmc.physics.data.qpos, atol=1e-9)
+    print(name, "episodes", len(ends_d), "ends", ends_d, "reward sum", r_d.sum())
+    dmc.close()
