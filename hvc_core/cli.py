@@ -647,6 +647,8 @@ def build_parser() -> argparse.ArgumentParser:
     bref.add_argument("--horizon", type=int, default=1, help="steps each candidate is scored over")
     bref.add_argument("--json", action="store_true")
     bref.set_defaults(func=cmd_bench_refine)
+    from hvc_core.cli_tasks import add_parsers as add_task_parsers
+    add_task_parsers(sub, bsub, CliError)
     return p
 
 
