@@ -72,3 +72,18 @@ def test_same_rewards_and_terminations_as_dm_control(name):
     np.testing.assert_allclose(hvc.data.qpos, dmc.physics.data.qpos, atol=1e-9)
     print(name, "episodes", len(ends_d), "ends", ends_d, "reward sum", r_d.sum())
     dmc.close()
+
+
+def test_walls_layout_written_into_the_model_equals_a_fresh_compile():
+    """Walls skip the recompile: the new layout's boxes written into the compiled model give
+    the model dm_control's MJCF compiles to (every geom field the layout can change)."""
+    from hvc_core.tasks.base import compile_mjcf
+    env = TaskEnv(make_task("walls"), vision=False, seed=0)
+    env.reset(seed=0)
+    first, first_pos = env.model, env.model.geom_pos.copy()
+    env.reset(seed=5)
+    assert env.model is first  # not recompiled
+    fresh = compile_mjcf(env.definition.root_entity.mjcf_model)
+    for field in ("geom_pos", "geom_size", "geom_rgba", "geom_rbound", "geom_aabb", "geom_quat"):
+        np.testing.assert_allclose(getattr(env.model, field), getattr(fresh, field), atol=1e-12, err_msg=field)
+    assert np.abs(env.model.geom_pos - first_pos).max() > 0.1  # the walls did move

@@ -98,7 +98,8 @@ def tracking_camera(model: mujoco.MjModel, width: int = 320, height: int = 240) 
 def _texture_signature(model: mujoco.MjModel) -> tuple:
     """What a GL context holds of a model: its textures and meshes (sizes and a checksum)."""
     import zlib
-    return (model.ntex, tuple(model.tex_width), tuple(model.tex_height), zlib.crc32(model.tex_data.tobytes()),
+    return (model.ntex, tuple(model.tex_width), tuple(model.tex_height), tuple(model.tex_adr),
+            zlib.crc32(np.ascontiguousarray(model.tex_data[::61]).tobytes()),
             model.nmesh, model.nmeshvert, model.nhfield, model.nskin)
 
 
@@ -107,13 +108,15 @@ def _rebind(self, model: mujoco.MjModel, camera: int | str | None = None) -> Non
     layout): the GL context is kept, and its textures too when the model's are the same, so
     that a new episode's layout costs no texture upload (forage: 0.8 s otherwise)."""
     r = self.renderer
-    old_sig = _texture_signature(self.model)
+    old_sig = getattr(self, "_signature", None) or _texture_signature(self.model)
+    new_sig = _texture_signature(model)
+    self._signature = new_sig
     self.model = model
     r._model = model
     r._scene = mujoco.MjvScene(model=model, maxgeom=r._scene.maxgeom)
     if camera is not None:
         self.camera = camera
-    if _texture_signature(model) != old_sig:
+    if new_sig != old_sig:
         r._gl_context.make_current()
         with _visual_quality(model, **(FAST_QUALITY if self.fast else {})):
             r._mjr_context.free()

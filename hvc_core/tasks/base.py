@@ -51,6 +51,10 @@ class Task:
         """A new arena layout in the definition's MJCF (dm_control's own distributions)."""
         definition.initialize_episode_mjcf(rs)
 
+    def needs_recompile(self, definition, model: mujoco.MjModel) -> bool:
+        """Whether the new layout in `definition` needs a fresh compile of the model."""
+        return self.recompile_each_episode
+
     def bind(self, definition, model: mujoco.MjModel, body: BodySim) -> None:
         """Index tables of this layout's compiled model."""
         self.body = body
@@ -154,9 +158,9 @@ class TaskEnv:
             self.rs = np.random.RandomState(seed)
         if regenerate:
             self.task.regenerate(self.definition, self.rs)
-        if self.model is None or not regenerate or self.task.recompile_each_episode:
+        if self.model is None or not regenerate or self.task.needs_recompile(self.definition, self.model):
             self._compile()
-        else:  # the layout lives in model parameters (go-to-target's target): no recompile
+        else:  # the layout lives in model parameters (a target, wall boxes): no recompile
             self.task.bind(self.definition, self.model, self.sim)
         qpos, qvel = self.starts.sample(self.rs, self.model, self.sim)
         self.sim.set_state(qpos, qvel)
