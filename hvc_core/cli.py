@@ -201,6 +201,12 @@ def cmd_train_ll(args) -> int:
     from hvc_core.skills.tracker import SkillTrainer
 
     cfg = train_config(args)
+    if args.ray_address and not args.serial:  # before the run folder is touched
+        from hvc_core.training.system import RayClusterError, check_cluster
+        try:
+            check_cluster(args.ray_address)
+        except RayClusterError as e:
+            raise CliError(f"--ray-address: {e}") from None
     return _run_to_end(lambda: SkillTrainer(cfg, args.run, resume=args.resume, serial=args.serial,
                                             ray_address=args.ray_address, progress=not args.json),
                        "train", args.json,
@@ -213,9 +219,10 @@ def _run_to_end(make, method: str, as_json: bool, summary) -> int:
     """Build a trainer or refiner (its bad-input errors become one CLI error line), run it to
     its end, close it, and print its result as JSON or as the one-line summary."""
     from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.training.system import RayClusterError
     try:
         worker = make()
-    except (CheckpointError, KeyError, FileNotFoundError, ValueError) as e:
+    except (CheckpointError, KeyError, FileNotFoundError, ValueError, RayClusterError) as e:
         raise CliError(str(e).strip('"')) from None
     try:
         res = getattr(worker, method)()

@@ -74,16 +74,41 @@ def test_same_rewards_and_terminations_as_dm_control(name):
     dmc.close()
 
 
-def test_walls_layout_written_into_the_model_equals_a_fresh_compile():
-    """Walls skip the recompile: the new layout's boxes written into the compiled model give
-    the model dm_control's MJCF compiles to (every geom field the layout can change)."""
+def _arrays(model) -> dict:
+    out = {}
+    for k in dir(model):
+        if not k.startswith("_"):
+            try:
+                v = getattr(model, k)
+            except Exception:
+                continue
+            if isinstance(v, np.ndarray):
+                out[k] = v
+    return out
+
+
+@pytest.mark.parametrize("name", ["heterogeneous_forage"])
+def test_layout_written_into_the_model_equals_a_fresh_compile(name):
+    """heterogeneous_forage skips the recompile: the new layout written into the
+    compiled model equals, in every array of the model, what dm_control's MJCF of that
+    layout compiles to; and the camera sees what a camera on the fresh model sees."""
+    from hvc_core.sim.render import egocentric_camera
     from hvc_core.tasks.base import compile_mjcf
-    env = TaskEnv(make_task("walls"), vision=False, seed=0)
+    env = TaskEnv(make_task(name), seed=0)
     env.reset(seed=0)
-    first, first_pos = env.model, env.model.geom_pos.copy()
-    env.reset(seed=5)
+    first, first_pos = env.model, env.model.body_pos.copy()
+    obs = env.reset(seed=5)
     assert env.model is first  # not recompiled
+    assert np.abs(env.model.body_pos - first_pos).max() > 0.1  # the spheres did move
     fresh = compile_mjcf(env.definition.root_entity.mjcf_model)
-    for field in ("geom_pos", "geom_size", "geom_rgba", "geom_rbound", "geom_aabb", "geom_quat"):
-        np.testing.assert_allclose(getattr(env.model, field), getattr(fresh, field), atol=1e-12, err_msg=field)
-    assert np.abs(env.model.geom_pos - first_pos).max() > 0.1  # the walls did move
+    a, b = _arrays(env.model), _arrays(fresh)
+    differ = [k for k in a if k in b and (a[k].shape != b[k].shape or not np.allclose(a[k], b[k]))]
+    assert differ == []
+    import mujoco
+    data = mujoco.MjData(fresh)
+    data.qpos[:], data.qvel[:] = env.data.qpos, env.data.qvel
+    mujoco.mj_forward(fresh, data)
+    cam = egocentric_camera(fresh, env.sim.camera)
+    np.testing.assert_array_equal(obs["egocentric"], cam.render(data))
+    cam.close()
+    env.close()

@@ -98,10 +98,12 @@ class DecisionEnv:
         plan = self._plan(action)
         obs_list, rewards, acts, flags = [], [], [], []
         terminated = truncated = False
+        proprio = self.last_observation["proprioception"]
         for i, act_fn in enumerate(plan):
-            a = np.asarray(act_fn(self.env.sim.proprioception()), np.float64)
+            a = np.asarray(act_fn(proprio), np.float64)
             res = self.env.step(a)
             obs_list.append(res.observation)
+            proprio = res.observation["proprioception"]
             rewards.append(res.reward)
             acts.append(a)
             terminated, truncated = res.terminated, res.truncated
@@ -118,7 +120,11 @@ class DecisionEnv:
 
 
 def _policy_action(policy, proprio: np.ndarray, phase: float, inputs=()) -> np.ndarray:
+    """A skill's mean action for proprioception + time input (+ controller inputs); `policy`
+    is a torch module or its `NumpyPolicyMean`."""
     obs = np.concatenate([proprio, [phase], np.asarray(inputs, np.float32)]).astype(np.float32)
+    if not isinstance(policy, torch.nn.Module):
+        return policy(obs)
     with torch.no_grad():
         return policy(torch.as_tensor(obs)).numpy()
 
@@ -129,7 +135,9 @@ class _Skill:
 
     def __init__(self, checkpoint: Path):
         from hvc_core.skills.tracker import load_policy, make_env
-        self.policy, self.config = load_policy(checkpoint)
+        from hvc_core.skills.networks import NumpyPolicyMean
+        self.torch_policy, self.config = load_policy(checkpoint)
+        self.policy = NumpyPolicyMean(self.torch_policy)
         env = make_env(self.config, "all")
         self.clip = env.clip
         self.obs_size = env.observation_size
@@ -191,7 +199,9 @@ class SwitchingController(DecisionEnv):
         if env.body.name != "humanoid":
             raise ValueError(f"controller 'switching' drives the humanoid, not the {env.body.name!r} body")
         self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "switching.pt")
-        self.policy, cfg = load_policy(self.checkpoint)
+        from hvc_core.skills.networks import NumpyPolicyMean
+        torch_policy, cfg = load_policy(self.checkpoint)
+        self.policy = NumpyPolicyMean(torch_policy)
         if cfg.get("controller") != "switching":
             raise ValueError(f"{self.checkpoint}: not a switching controller (controller {cfg.get('controller')!r})")
         sw = make_env(cfg, "all")
@@ -253,7 +263,9 @@ class SteerableController(DecisionEnv):
         if env.body.name != "humanoid":
             raise ValueError(f"controller 'steerable' drives the humanoid, not the {env.body.name!r} body")
         self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "steerable.pt")
-        self.policy, cfg = load_policy(self.checkpoint)
+        from hvc_core.skills.networks import NumpyPolicyMean
+        torch_policy, cfg = load_policy(self.checkpoint)
+        self.policy = NumpyPolicyMean(torch_policy)
         if cfg.get("controller") != "steerable":
             raise ValueError(f"{self.checkpoint}: not a steerable controller (controller {cfg.get('controller')!r})")
         self.clip = make_env(cfg, "all").clip

@@ -14,6 +14,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 _CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+# Larger values are corrupt, not motion (10 km in centimetres, thousands of turns in degrees),
+# and would overflow the retargeting's squares into inf.
+MAX_MAGNITUDE = 1e6
+# Longer frames would have the 30 Hz resampling make up frames the file does not hold.
+MAX_FRAME_TIME = 1.0
 
 
 class BvhError(ValueError):
@@ -131,7 +136,18 @@ def _floats(path, line_no, toks, n, what) -> np.ndarray:
         raise BvhError(path, line_no, f"{what}: expected a number, got {bad!r}") from None
     if not np.all(np.isfinite(vals)):
         raise BvhError(path, line_no, f"{what}: expected finite numbers, got NaN or inf")
+    if np.any(np.abs(vals) > MAX_MAGNITUDE):
+        bad = toks[int(np.argmax(np.abs(vals)))]
+        raise BvhError(path, line_no, f"{what}: expected numbers of magnitude at most {MAX_MAGNITUDE:g} "
+                                      f"(file units or degrees), got {bad}")
     return vals
+
+
+def _count(path, line_no, tok: str, what: str) -> int:
+    """A count the file declares: ASCII digits only (str.isdigit also takes '²' and '３')."""
+    if not (tok.isascii() and tok.isdigit()):
+        raise BvhError(path, line_no, f"expected {what} as a whole number, got {tok!r}")
+    return int(tok)
 
 
 def _is_float(tok: str) -> bool:
@@ -174,9 +190,9 @@ def parse_bvh(path: str | Path) -> Bvh:
                 raise BvhError(path, line_no, f"expected 'OFFSET x y z' for joint {name!r}")
             offset = _floats(path, line_no, toks[1:], 3, f"OFFSET of {name!r}")
             line_no, toks = cur.next_tokens("CHANNELS")
-            if toks[0] != "CHANNELS" or len(toks) < 2 or not toks[1].isdigit():
+            if toks[0] != "CHANNELS" or len(toks) < 2:
                 raise BvhError(path, line_no, f"expected 'CHANNELS n ...' for joint {name!r}")
-            count = int(toks[1])
+            count = _count(path, line_no, toks[1], f"the channel count of joint {name!r}")
             chans = tuple(toks[2:])
             if len(chans) != count or any(c not in _CHANNEL_NAMES for c in chans):
                 raise BvhError(path, line_no, f"expected {count} channel names from {_CHANNEL_NAMES} for joint {name!r}")
@@ -211,23 +227,33 @@ def parse_bvh(path: str | Path) -> Bvh:
     line_no, toks = cur.next_tokens("MOTION")
     if toks[0] != "MOTION":
         raise BvhError(path, line_no, f"expected 'MOTION', got {toks[0]!r}")
-    line_no, toks = cur.next_tokens("Frames:")
-    if toks[0] != "Frames:" or len(toks) != 2 or not toks[1].isdigit():
-        raise BvhError(path, line_no, "expected 'Frames: <count>'")
-    n_frames = int(toks[1])
+    frames_line, toks = cur.next_tokens("Frames:")
+    if toks[0] != "Frames:" or len(toks) != 2:
+        raise BvhError(path, frames_line, "expected 'Frames: <count>'")
+    n_frames = _count(path, frames_line, toks[1], "the 'Frames:' count")
     line_no, toks = cur.next_tokens("Frame Time:")
     if toks[:2] != ["Frame", "Time:"] or len(toks) != 3:
         raise BvhError(path, line_no, "expected 'Frame Time: <seconds>'")
     frame_time = float(_floats(path, line_no, toks[2:], 1, "Frame Time")[0])
-    if not frame_time > 0:
-        raise BvhError(path, line_no, f"expected a positive Frame Time, got {frame_time}")
+    if not 0 < frame_time <= MAX_FRAME_TIME:
+        raise BvhError(path, line_no, f"expected a Frame Time above 0 and at most {MAX_FRAME_TIME:g} s, got {frame_time:g}")
     if n_frames == 0:
-        raise BvhError(path, line_no - 1, "expected at least one frame")
-    motion = np.empty((n_frames, n_channels))
-    for f in range(n_frames):
-        try:
-            line_no, toks = cur.next_tokens(f"motion line {f + 1} of {n_frames}")
-        except BvhError:
-            raise BvhError(path, len(cur.lines) + 1, f"expected motion line {f + 1} of {n_frames}, but the file ends (truncated?)") from None
-        motion[f] = _floats(path, line_no, toks, n_channels, f"motion line {f + 1}")
+        raise BvhError(path, frames_line, "expected at least one frame")
+    motion = _motion(cur, n_frames, frames_line, n_channels)
     return Bvh(str(path), joints, frame_time, motion)
+
+
+def _motion(cur: _Lines, n_frames: int, frames_line: int, n_channels: int) -> np.ndarray:
+    """The motion lines, (frames, channels). The declared count is checked against the lines
+    the file holds before anything is read, and rows are kept as they are read, so memory is
+    bounded by the file's content whatever its header claims."""
+    held = sum(1 for line in cur.lines[cur.i:] if line.strip())
+    if held < n_frames:
+        raise BvhError(cur.path, len(cur.lines) + 1,
+                       f"the header declares {n_frames} frames (line {frames_line}) but the file holds "
+                       f"{held} motion line{'' if held == 1 else 's'} (truncated?)")
+    rows = []
+    for f in range(n_frames):
+        line_no, toks = cur.next_tokens(f"motion line {f + 1} of {n_frames}")
+        rows.append(_floats(cur.path, line_no, toks, n_channels, f"motion line {f + 1}"))
+    return np.array(rows).reshape(n_frames, n_channels)

@@ -49,7 +49,19 @@ def load_library(path: str | Path = DEFAULT_LIBRARY) -> dict[str, Clip]:
                     features={k: v[()].astype(np.float64) for k, v in g["features"].items()})
             except KeyError as e:
                 raise LibraryError(f"{path}: clip {cid!r} lacks field {e}") from None
+            _check_lengths(path, clips[cid])
         return clips
+
+
+def _check_lengths(path: Path, clip: Clip) -> None:
+    """Every per-frame array of a clip has one row per pose: a library that disagrees with
+    itself is refused here, not met as an index error in training."""
+    n = len(clip.qpos)
+    arrays = {"qvel": clip.qvel, "fit_error_per_frame": clip.fit_error_per_frame,
+              **{f"features/{k}": v for k, v in clip.features.items()}}
+    bad = {k: len(v) for k, v in arrays.items() if len(v) != n}
+    if n == 0 or bad:
+        raise LibraryError(f"{path}: clip {clip.id!r} has {n} poses but per-frame fields of other lengths {bad}")
 
 
 def save_library(path: str | Path, clips: dict[str, Clip]) -> None:

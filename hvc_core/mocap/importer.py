@@ -77,4 +77,15 @@ class ClipImporter:
         clip.fit_error_per_frame = per_frame
         clip.fit_error_mean, clip.fit_error_max = float(body_err.mean()), float(body_err.max())
         clip.features = self.poser.features(clip.qpos, clip.qvel)
+        _check_finite(clip, path)
         return clip
+
+
+def _check_finite(clip: Clip, path: Path) -> None:
+    """Refuse a clip with NaN or inf anywhere: the parser bounds every value, so this means
+    motion the retargeting could not follow, and it must not reach a library."""
+    arrays = {"qpos": clip.qpos, "qvel": clip.qvel, **{f"features.{k}": v for k, v in clip.features.items()}}
+    bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
+    if bad or not np.isfinite(clip.fit_error_mean):
+        raise ValueError(f"{path}: retargeting gave non-finite values in {bad or ['fit error']} "
+                         "(motion too fast or too far for the humanoid?)")

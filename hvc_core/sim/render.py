@@ -134,7 +134,17 @@ def _render_depth(self, data: mujoco.MjData) -> np.ndarray:
         r.disable_depth_rendering()
 
 
+def _upload_textures(self, texture_ids) -> None:
+    """Send changed textures of the bound model to the GL context."""
+    r = self.renderer
+    r._gl_context.make_current()
+    for t in texture_ids:
+        mujoco.mjr_uploadTexture(self.model, r._mjr_context, int(t))
+    self._signature = _texture_signature(self.model)
+
+
 Camera.rebind = _rebind
+Camera.upload_textures = _upload_textures
 Camera.render_depth = _render_depth
 
 

@@ -96,10 +96,48 @@ def save_fragments(path: str | Path, lib: dict) -> None:
 
 
 def load_fragments(path: str | Path) -> dict:
+    """A fragment library file, its declared counts checked against what it holds."""
     lib = read_json(path, "fragment library")
-    if lib.get("format") != FORMAT:
-        raise ValueError(f"{path}: field 'format' is {lib.get('format')!r}, expected {FORMAT!r}")
+    if not isinstance(lib, dict) or lib.get("format") != FORMAT:
+        got = lib.get("format") if isinstance(lib, dict) else type(lib).__name__
+        raise ValueError(f"{path}: field 'format' is {got!r}, expected {FORMAT!r}")
+    check_fragment_counts(path, lib)
     return lib
+
+
+def _whole(path, lib: dict, field: str) -> int:
+    v = lib.get(field)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"{path}: field {field!r} is {v!r}, expected a whole number ≥ 1")
+    return v
+
+
+def check_fragment_counts(path, lib: dict) -> None:
+    """Every count the file declares (fragment length, key size, copies, fragments per skill)
+    must match its fragments, so nothing downstream sizes anything from a claim alone."""
+    length, duplicate, key_size = (_whole(path, lib, f) for f in ("length", "duplicate", "key_size"))
+    if key_size != KEY_SIZE:
+        raise ValueError(f"{path}: field 'key_size' is {key_size}, expected {KEY_SIZE}")
+    frags, skills = lib.get("fragments"), lib.get("skills")
+    if not isinstance(frags, list) or not isinstance(skills, list):
+        raise ValueError(f"{path}: expected lists 'fragments' and 'skills'")
+    held: dict[str, int] = {}
+    for i, f in enumerate(frags):
+        ok = (isinstance(f, dict) and f.get("length") == length
+              and all(isinstance(f.get(k), list) and len(f[k]) == key_size for k in ("start_key", "end_key")))
+        if not ok:
+            raise ValueError(f"{path}: fragment {i} does not have the declared length {length} and two keys of "
+                             f"{key_size} numbers")
+        held[str(f.get("skill"))] = held.get(str(f.get("skill")), 0) + 1
+    names = set()
+    for row in skills:
+        name, declared = (row.get("skill"), row.get("fragments")) if isinstance(row, dict) else (None, None)
+        names.add(str(name))
+        if not isinstance(declared, int) or declared * duplicate != held.get(str(name), 0):
+            raise ValueError(f"{path}: skill {name!r} declares {declared!r} fragments × {duplicate} copies, "
+                             f"the file holds {held.get(str(name), 0)}")
+    if set(held) - names:
+        raise ValueError(f"{path}: fragments of skills {sorted(set(held) - names)} are not declared in 'skills'")
 
 
 def fragment_counts(lib: dict) -> dict:

@@ -6,6 +6,7 @@ checkpoint alone rebuilds the policy.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -62,3 +63,26 @@ class QNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([self.norm(obs), action], dim=-1)).squeeze(-1)
+
+
+class NumpyPolicyMean:
+    """μ_θ(s) of a `GaussianPolicy` evaluated in NumPy float32 for one observation at a
+    time: the high level's low-level controllers call a skill every control step, where
+    torch's per-call overhead (~0.17 ms here) would cost more than the matmuls (tested
+    equal to the torch forward)."""
+
+    def __init__(self, policy: GaussianPolicy):
+        self.mean = policy.norm.mean.detach().numpy().astype(np.float32)
+        self.inv_std = (1.0 / policy.norm.std.detach().numpy()).astype(np.float32)
+        lin = [m for m in policy.net if isinstance(m, nn.Linear)]
+        self.weights = [np.ascontiguousarray(m.weight.detach().numpy().T, dtype=np.float32) for m in lin]
+        self.biases = [m.bias.detach().numpy().astype(np.float32) for m in lin]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = np.clip((np.asarray(obs, np.float32) - self.mean) * self.inv_std, -10.0, 10.0)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = x @ w + b
+            if i < last:
+                x = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))  # ELU
+        return np.tanh(x)

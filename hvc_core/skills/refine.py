@@ -36,7 +36,7 @@ import torch
 from scipy.optimize import minimize
 
 from hvc_core.io import write_json_atomic
-from hvc_core.runs.metrics import MetricsWriter
+from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.skills.networks import GaussianPolicy
 
 
@@ -362,7 +362,9 @@ class SkillRefiner:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_dir / "config.json", {"kind": "refine", **self.skill_cfg,
                                                          "source": str(source), "refine": dataclasses.asdict(cfg)})
-        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+        # evaluations an earlier process logged past its last checkpoint are made again
+        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False,
+                                   resume_at=resume_point(existing[1] if existing is not None else None, "eval"))
         self.labellers = LabellerPool(self.skill_cfg, self.obs_size, self.action_size, cfg, serial, ray_address)
 
     def _anchor_policy(self) -> GaussianPolicy:
@@ -434,7 +436,8 @@ class SkillRefiner:
                    "refine": {"obs": torch.from_numpy(self.obs), "act": torch.from_numpy(self.act),
                               "anchor_obs": torch.from_numpy(self.anchor_obs),
                               "anchor_act": torch.from_numpy(self.anchor_act),
-                              "optimizer": self.opt.state_dict(), "history": self.history}}
+                              "optimizer": self.opt.state_dict(), "history": self.history},
+                   POSITIONS_KEY: positions(self.evals)}
         return save_checkpoint(self.run_dir, self.learner_steps, payload, self.skill_cfg, keep=self.cfg.iterations + 1)
 
     def refine(self) -> dict:

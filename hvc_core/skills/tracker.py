@@ -18,7 +18,7 @@ import torch
 from hvc_core.io import write_json_atomic
 from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
                                      resolve_checkpoint, save_checkpoint)
-from hvc_core.runs.metrics import MetricsWriter
+from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
 from hvc_core.skills.networks import GaussianPolicy
@@ -275,8 +275,10 @@ class SkillTrainer:
             self.system.replay.load_state({"data": {k: v.numpy() for k, v in replay_state["data"].items()},
                                            **{k: int(replay_state[k]) for k in ("size", "cursor", "added")}})
         self.system.env_steps = self.counters["env_steps"]
-        self.metrics = MetricsWriter(self.run_dir)
-        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False)
+        # rows an earlier process wrote past the checkpoint (or before any) are written again
+        at = existing[1] if existing is not None else None
+        self.metrics = MetricsWriter(self.run_dir, resume_at=resume_point(at, "metrics"))
+        self.evals = MetricsWriter(self.run_dir, "eval", tensorboard=False, resume_at=resume_point(at, "eval"))
 
     def _init_source(self) -> dict:
         """The --init-from checkpoint, checked to be a policy for this run's task and network."""
@@ -342,7 +344,8 @@ class SkillTrainer:
                    "replay": {"data": {k: torch.from_numpy(v) for k, v in rs["data"].items()},
                               "size": rs["size"], "cursor": rs["cursor"], "added": rs["added"]},
                    "obs_size": self.eval_env.observation_size, "action_size": self.eval_env.action_size,
-                   "learner_steps": self.system.learner_transitions}
+                   "learner_steps": self.system.learner_transitions,
+                   POSITIONS_KEY: positions(self.metrics, self.evals)}
         return save_checkpoint(self.run_dir, self.system.learner_transitions, payload, self.cfg_dict,
                                keep=self.cfg.keep_checkpoints)
 

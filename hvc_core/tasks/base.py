@@ -58,6 +58,7 @@ class Task:
     def bind(self, definition, model: mujoco.MjModel, body: BodySim) -> None:
         """Index tables of this layout's compiled model."""
         self.body = body
+        self._pair_mask = None
         self.ground_geom_mask = np.zeros(model.ngeom, bool)
         for g in definition.root_entity.ground_geoms if hasattr(definition.root_entity, "ground_geoms") else ():
             self.ground_geom_mask[_geom_id(model, g)] = True
@@ -77,9 +78,11 @@ class Task:
         n = data.ncon
         if n == 0:
             return False
+        if getattr(self, "_pair_mask", None) is None or self._pair_mask.shape[0] != len(self.ground_geom_mask):
+            a, b = self.body.nonfoot_geom_mask, self.ground_geom_mask
+            self._pair_mask = np.outer(a, b) | np.outer(b, a)  # (ngeom, ngeom): a disallowed pair
         g = data.contact.geom[:n]
-        a, b = self.body.nonfoot_geom_mask, self.ground_geom_mask
-        return bool(np.any((a[g[:, 0]] & b[g[:, 1]]) | (b[g[:, 0]] & a[g[:, 1]])))
+        return bool(self._pair_mask[g[:, 0], g[:, 1]].any())
 
     def after_step(self, data: mujoco.MjData) -> bool:
         """Whether the episode ends with this step (a fall); called before `reward`."""
@@ -162,6 +165,9 @@ class TaskEnv:
             self._compile()
         else:  # the layout lives in model parameters (a target, wall boxes): no recompile
             self.task.bind(self.definition, self.model, self.sim)
+            uploads = getattr(self.task, "texture_uploads", ())
+            if uploads and self.camera_renderer is not None:
+                self.camera_renderer.upload_textures(uploads)
         qpos, qvel = self.starts.sample(self.rs, self.model, self.sim)
         self.sim.set_state(qpos, qvel)
         position, yaw = self.task.spawn(self.definition, self.rs, self.data)

@@ -50,33 +50,11 @@ class RunThroughCorridor(Task):
 
 
 class Walls(RunThroughCorridor):
-    """The walls are the only thing a new layout changes, always 25 of them (one every 4 m
-    from x = 2): a new layout is written into the compiled model (position, size, colour
-    and the collision bounds MuJoCo derives from them) instead of recompiling it."""
+    """Each layout is compiled afresh: moving wall boxes inside their body would leave the
+    body's collision bounding-volume hierarchy (which MuJoCo builds only when compiling)
+    out of date."""
 
     name = "walls"
-    recompile_each_episode = False
-
-    def _wall_elements(self, definition):
-        return list(definition.root_entity._walls_body.geom)
-
-    def needs_recompile(self, definition, model) -> bool:
-        walls = self._wall_elements(definition)
-        return any(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, w.full_identifier) < 0 for w in walls) or \
-            len(walls) != getattr(self, "_num_walls", len(walls))
-
-    def bind(self, definition, model, body):
-        super().bind(definition, model, body)
-        walls = self._wall_elements(definition)
-        self._num_walls = len(walls)
-        for w in walls:
-            g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, w.full_identifier)
-            size = np.asarray(w.size, float)
-            model.geom_pos[g] = w.pos
-            model.geom_size[g] = size
-            model.geom_rgba[g] = w.rgba if w.rgba is not None else model.geom_rgba[g]
-            model.geom_rbound[g] = np.linalg.norm(size)  # a box's bounding sphere
-            model.geom_aabb[g] = np.r_[0.0, 0.0, 0.0, size]
 
     def arena(self):
         from dm_control.composer.variation import distributions

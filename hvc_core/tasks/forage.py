@@ -193,7 +193,51 @@ class HeterogeneousForage(MazeTask):
             randomize_spawn_rotation=False, target_type_rewards=[30.0, -10.0], target_type_proportions=[1, 1],
             shuffle_target_builders=True, aliveness_reward=0.01, physics_timestep=0.005, control_timestep=0.03)
 
+    # The room is fixed: a new episode moves the six spheres, swaps which colour pays and
+    # redraws the wall and floor textures, all of which live in model parameters. They are
+    # written into the compiled model (tested equal to a fresh compile, field by field), and
+    # the sphere textures whose colour changed are uploaded to the camera again.
+    recompile_each_episode = False
+
+    def needs_recompile(self, definition, model) -> bool:
+        if getattr(self, "_sphere_textures", None) is None or self._compiled is not model:
+            return True
+        names = [t.geom.full_identifier for t in itertools.chain(*definition._active_targets)]
+        return any(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) < 0 for n in names)
+
     def bind(self, definition, model, body):
+        from dm_control import mjcf
+        fresh = getattr(self, "_compiled", None) is not model
+        self.texture_uploads = []
+        if fresh:  # keep each sphere colour's texture image, by colour
+            self._compiled = model
+            self._sphere_textures = {}
+            for t in itertools.chain(*definition._active_targets):
+                i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, t._texture.full_identifier)
+                key = _colour(t._texture)
+                a, n = model.tex_adr[i], model.tex_width[i] * model.tex_height[i] * model.tex_nchannel[i]
+                self._sphere_textures[key] = model.tex_data[a:a + n].copy()
+        else:
+            for t in itertools.chain(*definition._active_targets):
+                frame = mjcf.get_attachment_frame(t.mjcf_model)
+                model.body_pos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame.full_identifier)] = frame.pos
+                i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, t._texture.full_identifier)
+                image = self._sphere_textures[_colour(t._texture)]
+                a = model.tex_adr[i]
+                if not np.array_equal(model.tex_data[a:a + len(image)], image):
+                    model.tex_data[a:a + len(image)] = image
+                    self.texture_uploads.append(int(i))
+            rgb = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
+            for mat in definition.root_entity.mjcf_model.find_all("material"):
+                if mat.texture is not None:
+                    m = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, mat.full_identifier)
+                    model.mat_texid[m, rgb] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE,
+                                                                mat.texture.full_identifier)
+            mujoco.mj_setConst(model, body.data)  # derived constants of the moved bodies
         super().bind(definition, model, body)
         # which colour pays this episode: builders are shuffled, type 0 always pays +30
         self.good_colour = "green" if definition._target_builders[0].keywords["rgb1"][1] > 0 else "red"
+
+
+def _colour(texture) -> tuple:
+    return tuple(np.round(np.r_[texture.rgb1, texture.rgb2], 6))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import time
 from typing import Callable
 
@@ -62,11 +63,63 @@ class SerialPool:
         pass
 
 
+class RayClusterError(ConnectionError):
+    """A Ray cluster that cannot be joined; the message names the cause and the fix."""
+
+
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[\w.\-]+):\d+$")
+CLUSTER_PROBE_SECONDS = 5.0
+
+
+def _token_header() -> dict[str, str]:
+    """The authorization header ray.init would send from this process: none unless
+    RAY_AUTH_MODE=token and a token is found (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH, ~/.ray/auth_token)."""
+    from ray._raylet import AuthenticationMode, AuthenticationTokenLoader, get_authentication_mode
+    if get_authentication_mode() != AuthenticationMode.TOKEN:
+        return {}
+    loader = AuthenticationTokenLoader.instance()
+    try:
+        return dict(loader.get_token_for_http_header()) if loader.has_token() else {}
+    except Exception:  # ray.exceptions.AuthenticationError: token mode, but no token anywhere
+        return {}
+
+
+def check_cluster(address: str, timeout: float = CLUSTER_PROBE_SECONDS) -> None:
+    """Ask the cluster's GCS for its id, as ray.init does first, with the token ray.init would
+    send. ray.init retries an unauthenticated or unanswered call for over a minute and then
+    fails without naming the cause; this fails within `timeout` s with the cause and the fix.
+    Addresses other than HOST:PORT ('auto', Ray Client's 'ray://…') are left to Ray."""
+    if not _HOST_PORT.match(address) or os.environ.get("RAY_USE_TLS", "0") not in ("", "0"):
+        return
+    import grpc
+    from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
+    header = _token_header()
+    with grpc.insecure_channel(address) as channel:
+        try:
+            gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel).GetClusterId(
+                gcs_service_pb2.GetClusterIdRequest(), timeout=timeout, metadata=list(header.items()))
+            return
+        except grpc.RpcError as e:
+            code, details = e.code(), e.details()
+    if code == grpc.StatusCode.UNAUTHENTICATED and header:
+        raise RayClusterError(f"Ray cluster {address} rejects this shell's token ({details}): set RAY_AUTH_TOKEN "
+                              "to the cluster's own, which `ray get-auth-token` prints on its head node")
+    if code == grpc.StatusCode.UNAUTHENTICATED:
+        raise RayClusterError(f"Ray cluster {address} uses token authentication and this shell sends no token "
+                              f"({details}): export RAY_AUTH_MODE=token and RAY_AUTH_TOKEN=<what `ray get-auth-token` "
+                              "prints on the head node> (or RAY_AUTH_TOKEN_PATH=<a file holding it>); see the "
+                              "README, 'Training on a cluster'")
+    raise RayClusterError(f"Ray cluster {address} cannot be reached ({code.name}: {details}; waited up to "
+                          f"{timeout:g} s): is `ray start --head --port <port>` running there, and the port open?")
+
+
 def init_ray(address: str | None = None):
     """Ray, started once per process: a local Ray sized to the machine, or the cluster at
-    `address`; returns the module."""
+    `address` (checked first by `check_cluster`); returns the module."""
     import ray
     if not ray.is_initialized():
+        if address:
+            check_cluster(address)
         ray.init(address=address, num_cpus=None if address else os.cpu_count(), include_dashboard=False,
                  log_to_driver=False, ignore_reinit_error=True, configure_logging=False)
     return ray
