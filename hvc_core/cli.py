@@ -23,6 +23,21 @@ def _print_table(rows: list[dict], cols: list[str]) -> None:
         print("  ".join(str(r.get(c, "")).ljust(widths[c]) for c in cols))
 
 
+MAPPING_FORMAT = """\
+A mapping file has one 'bvh_joint humanoid_body' pair per line ('#' starts a comment). The
+joint for a body is the BVH joint whose bone starts where the body does (the hip joint for
+lfemur, the knee for ltibia); 'root' must be mapped, at least 6 bodies in all. The bodies:
+  root                      pelvis
+  lfemur ltibia lfoot ltoes left hip, knee, ankle, toes (r… for the right leg)
+  upperback thorax          spine half way to the chest; chest, where the arms leave it
+  upperneck head            neck; head
+  lhumerus lradius lwrist   left shoulder, elbow, wrist (r… for the right arm)
+Every line this command writes is a guess from the hierarchy's structure, with a comment
+saying what the joint was taken for; check them, edit, and import:
+  hvc mocap mapping dance.bvh --out dance_map.txt
+  hvc mocap import dance.bvh --library lib.h5 --mapping dance_map.txt
+"""
+
 _CLIP_COLS = ["id", "category", "frames", "duration_s", "cyclic", "fit_error_mean_m", "fit_error_max_m"]
 
 
@@ -73,6 +88,32 @@ def cmd_mocap_import(args) -> int:
     else:
         _print_table(rows, _CLIP_COLS)
         print(f"{len(rows)} clip(s) written to {args.clip_library} ({len(library)} in the library)")
+    return 0
+
+
+def cmd_mocap_mapping(args) -> int:
+    """Write a starting joint mapping for a BVH file's hierarchy (to --out, else stdout)."""
+    from hvc_core.io import write_text_atomic
+    from hvc_core.mocap.bvh import BvhError, parse_bvh
+    from hvc_core.mocap.mapping import MappingError, check_mapping
+    from hvc_core.mocap.mapping_guess import MAPPED_BODIES, as_mapping, guess_mapping, mapping_text
+
+    if args.out and Path(args.out).exists() and not args.overwrite:
+        raise CliError(f"{args.out}: file exists (an edited mapping?); use --overwrite to replace it")
+    try:
+        bvh = parse_bvh(args.bvh)
+        guesses = guess_mapping(bvh)
+        check_mapping(as_mapping(guesses), bvh.names, MAPPED_BODIES, args.bvh)
+    except (BvhError, MappingError) as e:
+        raise CliError(str(e)) from None
+    text = mapping_text(guesses, args.bvh)
+    if not args.out:
+        print(text, end="")
+        return 0
+    write_text_atomic(args.out, text)
+    mapped = sum(1 for g in guesses if g.joint)
+    print(f"{mapped} of {len(MAPPED_BODIES)} humanoid bodies mapped in {args.out}; check its lines, then:\n"
+          f"  hvc mocap import {args.bvh} --library <library.h5> --mapping {args.out}")
     return 0
 
 
@@ -479,6 +520,12 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--overwrite", action="store_true", help="replace clips whose id already exists")
     imp.add_argument("--json", action="store_true", help="print a JSON list of the imported clips")
     imp.set_defaults(func=cmd_mocap_import)
+    mp = msub.add_parser("mapping", help="write a starting joint mapping for a BVH file from another skeleton",
+                         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=MAPPING_FORMAT)
+    mp.add_argument("bvh", help="BVH file whose hierarchy to map")
+    mp.add_argument("--out", help="mapping file to write (default: print it)")
+    mp.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    mp.set_defaults(func=cmd_mocap_mapping)
     lst = msub.add_parser("list", help="table of the clips in a library")
     lst.add_argument("--library", dest="clip_library", default=str(DEFAULT_LIBRARY),
                      help="clip library (default: the shipped one)")

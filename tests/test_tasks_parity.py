@@ -87,28 +87,30 @@ def _arrays(model) -> dict:
     return out
 
 
-@pytest.mark.parametrize("name", ["heterogeneous_forage"])
-def test_layout_written_into_the_model_equals_a_fresh_compile(name):
-    """heterogeneous_forage skips the recompile: the new layout written into the
-    compiled model equals, in every array of the model, what dm_control's MJCF of that
-    layout compiles to; and the camera sees what a camera on the fresh model sees."""
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_each_new_layout_is_the_model_dm_control_compiles(name):
+    """However hvc brings a new layout in (go-to-target's target and the heterogeneous room
+    written into the model, walls and gaps by editing the compiled spec, forage compiled
+    afresh), the model equals, in every array, what `mjcf.Physics` compiles dm_control's
+    MJCF of that layout to; and the camera sees what a camera on that model sees."""
+    import mujoco
+    from dm_control import mjcf
     from hvc_core.sim.render import egocentric_camera
-    from hvc_core.tasks.base import compile_mjcf
     env = TaskEnv(make_task(name), seed=0)
     env.reset(seed=0)
-    first, first_pos = env.model, env.model.body_pos.copy()
+    first = env.model.body_pos.copy(), env.model.geom_pos.copy(), env.model.site_pos.copy()
     obs = env.reset(seed=5)
-    assert env.model is first  # not recompiled
-    assert np.abs(env.model.body_pos - first_pos).max() > 0.1  # the spheres did move
-    fresh = compile_mjcf(env.definition.root_entity.mjcf_model)
+    now = env.model.body_pos, env.model.geom_pos, env.model.site_pos
+    assert any(a.shape != b.shape or np.abs(a - b).max() > 0.1 for a, b in zip(first, now))  # a new layout
+    fresh = mjcf.Physics.from_mjcf_model(env.definition.root_entity.mjcf_model).model.ptr
     a, b = _arrays(env.model), _arrays(fresh)
     differ = [k for k in a if k in b and (a[k].shape != b[k].shape or not np.allclose(a[k], b[k]))]
     assert differ == []
-    import mujoco
-    data = mujoco.MjData(fresh)
-    data.qpos[:], data.qvel[:] = env.data.qpos, env.data.qvel
-    mujoco.mj_forward(fresh, data)
-    cam = egocentric_camera(fresh, env.sim.camera)
-    np.testing.assert_array_equal(obs["egocentric"], cam.render(data))
-    cam.close()
+    if env.vision:
+        data = mujoco.MjData(fresh)
+        data.qpos[:], data.qvel[:] = env.data.qpos, env.data.qvel
+        mujoco.mj_forward(fresh, data)
+        cam = egocentric_camera(fresh, env.sim.camera)
+        np.testing.assert_array_equal(obs["egocentric"], cam.render(data))
+        cam.close()
     env.close()

@@ -2,7 +2,7 @@
 
 The CMU (cgspeed) skeleton is built in. Other skeletons give a small text file with one
 `bvh_joint humanoid_body` pair per line (`#` starts a comment); the root must be mapped to
-`root`.
+`root`. `hvc mocap mapping` writes a starting one (`mapping_guess`).
 """
 from __future__ import annotations
 
@@ -45,12 +45,19 @@ def load_mapping(path: str | Path) -> dict[str, str]:
     return mapping
 
 
-def check_mapping(mapping: dict[str, str], bvh_names: list[str], body_names, source: str) -> None:
-    """Raise MappingError if the hierarchy cannot be mapped onto the humanoid."""
+def check_mapping(mapping: dict[str, str], bvh_names: list[str], body_names, source: str,
+                  builtin: bool = False) -> None:
+    """Raise MappingError if the hierarchy cannot be mapped onto the humanoid; a hierarchy
+    the mapping does not fit is told how to get one that does."""
     missing = [j for j in mapping if j not in bvh_names]
     if missing:
-        raise MappingError(f"{source}: hierarchy cannot be mapped: BVH joints {missing} of the mapping "
-                           f"are not in the file (it has {len(bvh_names)} joints: {bvh_names[:6]}...)")
+        which = "the built-in CMU mapping" if builtin else "the mapping"
+        shown = f"{missing[:4]}{f' and {len(missing) - 4} more' if len(missing) > 4 else ''}"
+        raise MappingError(f"{source}: hierarchy cannot be mapped: BVH joints {shown} of {which} are not in the "
+                           f"file (it has {len(bvh_names)} joints: {bvh_names[:6]}...); pass --mapping FILE: "
+                           f"`hvc mocap mapping {source} --out map.txt` writes a starting one to check and edit, "
+                           "and `hvc mocap mapping --help` (or the README, 'Motion capture') gives the format "
+                           "and the humanoid's body names")
     bad = [b for b in mapping.values() if b not in body_names]
     if bad:
         raise MappingError(f"{source}: mapping names humanoid bodies {bad} that do not exist")

@@ -68,6 +68,7 @@ class Retargeter:
     def __init__(self, mapping: dict[str, str] | None = None, config: RetargetConfig = RetargetConfig(),
                  model: mujoco.MjModel | None = None):
         self.mapping = dict(CMU_MAPPING if mapping is None else mapping)
+        self.builtin_mapping = mapping is None
         self.config = config
         self.model = model if model is not None else floor_model()
         self.humanoid = Humanoid.from_model(self.model)
@@ -147,7 +148,7 @@ class Retargeter:
 
     def targets(self, bvh: Bvh) -> tuple[np.ndarray, np.ndarray, dict, float]:
         """Times (T,) and world target positions (T, B, 3) of the mapped joints, resampled."""
-        check_mapping(self.mapping, bvh.names, self.humanoid.body_ids, bvh.path)
+        check_mapping(self.mapping, bvh.names, self.humanoid.body_ids, bvh.path, builtin=self.builtin_mapping)
         offsets, per_joint, g = self.match_segments(bvh)
         # Root translation channels are scaled globally; FK with scaled offsets.
         scaled = dataclasses.replace(bvh, motion=bvh.motion.copy())

@@ -96,10 +96,12 @@ def tracking_camera(model: mujoco.MjModel, width: int = 320, height: int = 240) 
 
 
 def _texture_signature(model: mujoco.MjModel) -> tuple:
-    """What a GL context holds of a model: its textures and meshes (sizes and a checksum)."""
+    """What a GL context holds of a model: its textures (sizes and a checksum), meshes and
+    the grid of every plane geom (mjr_makeContext builds one display list per plane)."""
     import zlib
-    return (model.ntex, tuple(model.tex_width), tuple(model.tex_height), tuple(model.tex_adr),
-            zlib.crc32(np.ascontiguousarray(model.tex_data[::61]).tobytes()),
+    planes = model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
+    return (zlib.crc32(np.ascontiguousarray(model.geom_size[planes]).tobytes()), int(planes.sum()),model.ntex, tuple(model.tex_width), tuple(model.tex_height), tuple(model.tex_adr),
+            zlib.crc32(np.ascontiguousarray(model.tex_data[::997]).tobytes()),
             model.nmesh, model.nmeshvert, model.nhfield, model.nskin)
 
 
@@ -111,9 +113,11 @@ def _rebind(self, model: mujoco.MjModel, camera: int | str | None = None) -> Non
     old_sig = getattr(self, "_signature", None) or _texture_signature(self.model)
     new_sig = _texture_signature(model)
     self._signature = new_sig
+    old = self.model
     self.model = model
     r._model = model
-    r._scene = mujoco.MjvScene(model=model, maxgeom=r._scene.maxgeom)
+    if (model.nskin, model.nflex) != (0, 0) or (old.nskin, old.nflex) != (0, 0):
+        r._scene = mujoco.MjvScene(model=model, maxgeom=r._scene.maxgeom)  # else the scene is model-free
     if camera is not None:
         self.camera = camera
     if new_sig != old_sig:

@@ -55,6 +55,11 @@ class Task:
         """Whether the new layout in `definition` needs a fresh compile of the model."""
         return self.recompile_each_episode
 
+    def edit_spec(self, definition, spec: mujoco.MjSpec) -> bool:
+        """Bring the compiled spec up to the definition's new layout in place, if this task
+        knows how (True), instead of converting dm_control's whole MJCF again (False)."""
+        return False
+
     def bind(self, definition, model: mujoco.MjModel, body: BodySim) -> None:
         """Index tables of this layout's compiled model."""
         self.body = body
@@ -109,10 +114,15 @@ def _geom_id(model: mujoco.MjModel, element) -> int:
 
 
 def compile_mjcf(root) -> mujoco.MjModel:
-    """Compile a dm_control MJCF root with the SPEC's physics time step."""
-    from dm_control import mjcf
+    """Compile a dm_control MJCF root with the SPEC's physics time step (as
+    `mjcf.Physics.from_mjcf_model` does, tested equal)."""
+    return mjcf_spec(root).compile()
+
+
+def mjcf_spec(root) -> mujoco.MjSpec:
+    """The MuJoCo spec of a dm_control MJCF root (its XML and assets)."""
     root.option.timestep = PHYSICS_TIMESTEP
-    return mjcf.Physics.from_mjcf_model(root).model.ptr
+    return mujoco.MjSpec.from_string(root.to_xml_string(), assets=root.get_assets())
 
 
 class TaskEnv:
@@ -139,8 +149,12 @@ class TaskEnv:
         self.max_steps = int(round(task.time_limit / CONTROL_TIMESTEP))
 
     # --- layout ----------------------------------------------------------------------------
-    def _compile(self) -> None:
-        self.model = compile_mjcf(self.definition.root_entity.mjcf_model)
+    def _compile(self, edited: bool = False) -> None:
+        """Compile this episode's layout: from dm_control's MJCF, or (`edited`) from the spec
+        the task has just brought up to date (no XML round trip: ~3 ms instead of ~50)."""
+        if not edited:
+            self.spec = mjcf_spec(self.definition.root_entity.mjcf_model)
+        self.model = self.spec.compile()
         self.sim = self.body.bind(self.model)
         self.task.bind(self.definition, self.model, self.sim)
         if self.vision or self.depth:
@@ -161,8 +175,10 @@ class TaskEnv:
             self.rs = np.random.RandomState(seed)
         if regenerate:
             self.task.regenerate(self.definition, self.rs)
-        if self.model is None or not regenerate or self.task.needs_recompile(self.definition, self.model):
+        if self.model is None or not regenerate:
             self._compile()
+        elif self.task.needs_recompile(self.definition, self.model):
+            self._compile(edited=self.task.edit_spec(self.definition, self.spec))
         else:  # the layout lives in model parameters (a target, wall boxes): no recompile
             self.task.bind(self.definition, self.model, self.sim)
             uploads = getattr(self.task, "texture_uploads", ())

@@ -49,12 +49,29 @@ class RunThroughCorridor(Task):
         return float(data.xpos[self.body.root_body, 0] - self.spawn_x)
 
 
+def _set_geom(g, el) -> None:
+    """Copy a dm_control geom element's layout attributes onto a spec geom."""
+    g.pos = np.asarray(el.pos, float)
+    g.size = np.r_[np.asarray(el.size, float), np.zeros(3 - len(el.size))]
+    if el.rgba is not None:
+        g.rgba = np.asarray(el.rgba, float)
+
+
 class Walls(RunThroughCorridor):
-    """Each layout is compiled afresh: moving wall boxes inside their body would leave the
-    body's collision bounding-volume hierarchy (which MuJoCo builds only when compiling)
-    out of date."""
+    """A new layout moves and resizes the 25 wall boxes (one every 4 m from x = 2): the spec
+    already compiled is edited and compiled again (the compiler rebuilds the collision
+    bounding volumes a moved box needs; tested equal to compiling dm_control's MJCF)."""
 
     name = "walls"
+
+    def edit_spec(self, definition, spec) -> bool:
+        walls = list(definition.root_entity._walls_body.geom)
+        geoms = [spec.geom(w.full_identifier) for w in walls]
+        if any(g is None for g in geoms) or len(spec.body("walls").geoms) != len(walls):
+            return False
+        for g, w in zip(geoms, walls):
+            _set_geom(g, w)
+        return True
 
     def arena(self):
         from dm_control.composer.variation import distributions
@@ -64,7 +81,24 @@ class Walls(RunThroughCorridor):
 
 
 class Gaps(RunThroughCorridor):
+    """A new layout has other platforms (their number changes): the ground body's boxes in
+    the compiled spec are replaced by the new ones and the spec compiled again (tested
+    equal to compiling dm_control's MJCF)."""
+
     name = "gaps"
+
+    def edit_spec(self, definition, spec) -> bool:
+        arena = definition.root_entity
+        body = spec.body("ground")
+        if body is None:
+            return False
+        for g in list(body.geoms):
+            spec.delete(g)
+        for el in arena._ground_body.geom:
+            g = body.add_geom(name=el.full_identifier, type=mujoco.mjtGeom.mjGEOM_BOX)
+            _set_geom(g, el)
+        plane = spec.geom(arena._ground_plane.full_identifier) if arena._ground_plane.name else None
+        return plane is not None or True
 
     def arena(self):
         from dm_control.composer.variation import distributions
