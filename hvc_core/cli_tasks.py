@@ -88,7 +88,7 @@ def add_parsers(sub, bsub, CliError) -> None:
     tp.add_argument("--policy", choices=("random",), default="random", help="the high level (random)")
     tp.add_argument("--episodes", type=int, default=10)
     tp.add_argument("--seed", type=int, default=0)
-    tp.add_argument("--video", default=None, help="mp4 of the first episode: third-person | egocentric")
+    tp.add_argument("--video", default=None, help="mp4 of the first episodes (up to 300 steps): third-person | egocentric")
     tp.add_argument("--json", action="store_true")
     tp.set_defaults(func=make_cmd_tasks_play(CliError))
     bt = bsub.add_parser("tasks", help="control steps/s of every task on hvc vs dm_control, same policy, resets included")

@@ -12,6 +12,9 @@ from hvc_core.highlevel.controllers import body_of, make_controller
 from hvc_core.tasks import make_task, TaskEnv
 
 
+VIDEO_FRAMES = 300  # the video shows episodes from the first on until it holds this many steps
+
+
 def bootstrap_ci(values, level: float = 0.95, samples: int = 2000, seed: int = 0) -> list[float]:
     """Percentile bootstrap confidence interval of the mean."""
     v = np.asarray(values, float)
@@ -32,7 +35,8 @@ def random_action(dec, rng: np.random.Generator):
 
 def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragments: str | None = None,
          video: str | Path | None = None, progress: bool = True) -> dict:
-    """Episodes of a random high level; returns the summary of `hvc tasks play --json`."""
+    """Episodes of a random high level; returns the summary of `hvc tasks play --json`.
+    The video holds the first episodes, up to `VIDEO_FRAMES` control steps."""
     t = make_task(task)
     env = TaskEnv(t, body=body_of(controller), vision=t.vision or video is not None, seed=seed)
     dec = make_controller(controller, env, fragments=fragments)
@@ -49,13 +53,15 @@ def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragment
             third = tracking_camera(env.model, 192, 192) if third is None else third
             third.rebind(env.model)
             third.camera.trackbodyid = env.sim.root_body
+            if t.name in ("forage", "heterogeneous_forage"):  # look down into the maze
+                third.camera.distance, third.camera.elevation = 3.5, -50.0
         ret = n = nd = 0
         while True:
             d = dec.step(random_action(dec, rng))
             ret += sum(d.rewards)
             n += d.steps
             nd += 1
-            if video is not None and ep == 0:
+            if video is not None and len(frames) < VIDEO_FRAMES:
                 for o in d.observations:
                     ego = np.kron(o["egocentric"], np.ones((3, 3, 1), np.uint8))
                     frames.append(np.concatenate([third.render(env.data), ego], axis=1))
