@@ -6,7 +6,9 @@ from the egocentric view, as dm_control does.
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
+import weakref
 
 import mujoco
 import numpy as np
@@ -36,6 +38,19 @@ def _visual_quality(model: mujoco.MjModel, **values):
             setattr(q, k, v)
 
 
+_LIVE: "weakref.WeakSet[Camera]" = weakref.WeakSet()
+
+
+def _close_all() -> None:
+    """Free every live renderer while EGL/OSMesa still exist (at interpreter exit their
+    finalisers would run after the GL library is torn down, and fail noisily)."""
+    for cam in list(_LIVE):
+        try:
+            cam.close()
+        except Exception:
+            pass
+
+
 class Camera:
     """One offscreen renderer bound to one camera of a model."""
 
@@ -51,6 +66,10 @@ class Camera:
         for g in hide_groups:
             self.option.geomgroup[g] = 0
         self.fast = fast
+        if not _LIVE:  # registered after the GL backend's own exit hook, so it runs before it
+            atexit.unregister(_close_all)
+            atexit.register(_close_all)
+        _LIVE.add(self)
 
     def render(self, data: mujoco.MjData, out: np.ndarray | None = None) -> np.ndarray:
         """(height, width, 3) uint8 frame of the current state."""
