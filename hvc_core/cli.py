@@ -703,6 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
     bref.set_defaults(func=cmd_bench_refine)
     from hvc_core.cli_tasks import add_parsers as add_task_parsers
     add_task_parsers(sub, bsub, CliError)
+    from hvc_core.cli_highlevel import add_parsers as add_highlevel_parsers
+    add_highlevel_parsers(sub, CliError)
     return p
 
 

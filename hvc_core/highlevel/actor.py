@@ -86,7 +86,7 @@ class HLActor:
         record with `final` set holds the inputs of its final observation."""
         cfg, dec, pol = self.cfg, self.dec, self.policy
         while True:
-            obs = dec.reset(self.seed * 1_000_003 + self.episodes_started)
+            obs = dec.reset((self.seed * 1_000_003 + self.episodes_started) % 2 ** 32)
             self.episodes_started += 1
             pol.reset()
             episode = {"return": 0.0, "length": 0, "decisions": 0, "actions": set()}

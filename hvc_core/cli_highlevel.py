@@ -1,0 +1,97 @@
+"""The `hvc train-hl` and `hvc eval-hl` commands (kept beside cli.py, which wires them in)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def make_commands(CliError):
+    def cmd_train_hl(args) -> int:
+        from hvc_core.highlevel.config import HL_CONTROLLERS, PRESETS, preset_config
+        from hvc_core.highlevel.trainer import HLTrainer
+        from hvc_core.runs.checkpoint import CheckpointError
+        from hvc_core.tasks import TASK_NAMES
+        if args.task not in TASK_NAMES:
+            raise CliError(f"--task {args.task}: unknown task (valid: {', '.join(TASK_NAMES)})")
+        if args.controller not in HL_CONTROLLERS:
+            raise CliError(f"--controller {args.controller}: unknown controller (valid: {', '.join(HL_CONTROLLERS)})")
+        if args.preset and args.preset not in PRESETS:
+            raise CliError(f"--preset {args.preset}: no such preset (valid: {', '.join(PRESETS)})")
+        if args.fragments and args.controller not in ("fragments", "query"):
+            raise CliError(f"--fragments is for --controller fragments or query, not {args.controller}")
+        if args.fragments and not Path(args.fragments).is_file():
+            raise CliError(f"--fragments {args.fragments}: no such fragment library")
+        if args.init_from and args.resume:
+            raise CliError("--init-from starts a new run; --resume continues one: give one of them")
+        over = dict(steps=args.steps, actors=args.actors, seed=args.seed, fragments=args.fragments,
+                    init_from=args.init_from, critic_warmup=args.critic_warmup, log_every=args.log_every,
+                    checkpoint_every=args.checkpoint_every)
+        cfg = preset_config(args.task, args.controller, args.preset, **over)
+        if args.ray_address and not args.serial:
+            from hvc_core.training.system import RayClusterError, check_cluster
+            try:
+                check_cluster(args.ray_address)
+            except RayClusterError as e:
+                raise CliError(f"--ray-address: {e}") from None
+        try:
+            trainer = HLTrainer(cfg, args.run, resume=args.resume, serial=args.serial, ray_address=args.ray_address,
+                                progress=not args.json)
+        except (CheckpointError, ValueError, FileNotFoundError, KeyError) as e:
+            raise CliError(str(e).strip("'\"")) from None
+        try:
+            res = trainer.train()
+        finally:
+            trainer.close()
+        print(json.dumps(res, indent=2) if args.json else
+              f"run {args.run}: env_steps {res['env_steps']}, learner_steps {res['learner_steps']}, "
+              f"{res['episodes']} episodes, {res['wall_seconds']:.0f} s")
+        return 0
+
+    def cmd_eval_hl(args) -> int:
+        from hvc_core.highlevel.evaluate import evaluate
+        from hvc_core.runs.checkpoint import CheckpointError
+        if args.episodes < 1:
+            raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+        try:
+            out = evaluate(args.target, episodes=args.episodes, seed=args.seed, record=args.record,
+                           progress=not args.json)
+        except (CheckpointError, ValueError, FileNotFoundError, KeyError) as e:
+            raise CliError(str(e).strip("'\"")) from None
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            for k, v in out.items():
+                print(f"{k:<24} {v}")
+        return 0
+
+    return cmd_train_hl, cmd_eval_hl
+
+
+def add_parsers(sub, CliError) -> None:
+    from hvc_core.highlevel.config import HL_CONTROLLERS
+    train, evaluate = make_commands(CliError)
+    t = sub.add_parser("train-hl", help="train a high-level agent (LSTM over vision and proprioception) on a task")
+    t.add_argument("--task", required=True, help="go_to_target | walls | gaps | forage | heterogeneous_forage")
+    t.add_argument("--controller", required=True, help=" | ".join(HL_CONTROLLERS))
+    t.add_argument("--run", required=True, help="run folder (runs/<name>)")
+    t.add_argument("--fragments", default=None, help="fragment library (fragments/query; default the shipped one)")
+    t.add_argument("--preset", default=None, help="Table 1 preset (default: the task's own)")
+    t.add_argument("--steps", type=int, default=None, help="env (control) steps to train for")
+    t.add_argument("--actors", type=int, default=None)
+    t.add_argument("--ray-address", default=None)
+    t.add_argument("--serial", action="store_true", help="actors in this process (no Ray)")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--init-from", default=None, help="a high-level checkpoint or run whose agent starts this run")
+    t.add_argument("--critic-warmup", type=int, default=None, help="learner updates that train only the critic")
+    t.add_argument("--log-every", type=int, default=None)
+    t.add_argument("--checkpoint-every", type=int, default=None)
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=train)
+    e = sub.add_parser("eval-hl", help="evaluate a high-level agent; --record writes every episode (HDF5)")
+    e.add_argument("target", help="run folder or checkpoint")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=evaluate)

@@ -1,0 +1,295 @@
+"""`hvc train-hl`: the high-level agent trained on the actor–learner system (SPEC §8).
+
+Actors (`HLActor`, in process with `serial`, else Ray actors on a local Ray or a cluster)
+write unrolls into a trajectory replay; the learner samples batches of unrolls and updates
+(`updates_per_trajectory` per unroll written); actors pull parameters every `pull_every`
+unrolls. Metrics (JSONL + TensorBoard) against learner steps (transitions processed =
+updates × batch × unroll, the paper's x-axis) and env steps: episode return, length, the
+task's measure, entropy, value loss, decisions per episode, distinct actions (fragments)
+used, throughput. Checkpoints hold agent, target, optimiser, counters and the replay, so
+`--resume` continues exactly; `--init-from` starts a new run from another run's agent.
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hvc_core.highlevel.actor import HLActor, build_agent, build_env
+from hvc_core.highlevel.config import HLConfig, config_differences, config_from_dict, config_to_dict
+from hvc_core.highlevel.learner import HLLearner
+from hvc_core.io import write_json_atomic
+from hvc_core.rl.replay import TrajectoryReplay
+from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
+                                      resolve_checkpoint, save_checkpoint)
+from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
+from hvc_core.training.actor import VariableSource
+
+KIND = "highlevel"
+
+
+def file_sha256(path: str | Path) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class _SerialPool:
+    def __init__(self, cfg_dict: dict, n: int, seed: int):
+        self.source = VariableSource()
+        self.actors = [HLActor(cfg_dict, seed * 1000 + i + 1, self.source) for i in range(n)]
+        self._next = 0
+
+    def publish(self, version, params):
+        self.source.set(version, params)
+
+    def gather(self, per_call):
+        a = self.actors[self._next]
+        self._next = (self._next + 1) % len(self.actors)
+        return [a.collect(per_call)]
+
+    def close(self):
+        for a in self.actors:
+            a.env.close()
+
+
+class _RayPool:
+    def __init__(self, cfg_dict: dict, n: int, seed: int, address: str | None):
+        from hvc_core.training.system import _RemoteSource, init_ray
+        self.ray = init_ray(address)
+        self.source_handle = self.ray.remote(num_cpus=0)(VariableSource).remote()
+        remote = self.ray.remote(num_cpus=1)(HLActor)
+        self.actors = [remote.remote(cfg_dict, seed * 1000 + i + 1, _RemoteSource(self.source_handle)) for i in range(n)]
+        self.pending: dict = {}
+
+    def publish(self, version, params):
+        self.ray.get(self.source_handle.set.remote(version, params))
+
+    def gather(self, per_call):
+        for a in self.actors:
+            if a not in self.pending.values():
+                self.pending[a.collect.remote(per_call)] = a
+        done, _ = self.ray.wait(list(self.pending), num_returns=1)
+        out = []
+        for ref in done:
+            actor = self.pending.pop(ref)
+            out.append(self.ray.get(ref))
+            self.pending[actor.collect.remote(per_call)] = actor
+        return out
+
+    def close(self):
+        for a in self.actors:
+            self.ray.kill(a)
+        self.ray.kill(self.source_handle)
+
+
+def hl_config_of(data: dict, path) -> HLConfig:
+    """The run config inside a loaded checkpoint, which must be a high-level one."""
+    cfg = dict(data["config"])
+    if cfg.pop("kind", None) != KIND:
+        raise CheckpointError(f"{path}: not a high-level agent's checkpoint (a low-level skill?)")
+    try:
+        return config_from_dict(cfg)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable high-level config ({e})") from None
+
+
+def replay_spec(sample: dict) -> dict:
+    return {k: (np.asarray(v).shape, np.asarray(v).dtype) for k, v in sample.items()}
+
+
+class HLTrainer:
+    def __init__(self, cfg: HLConfig, run_dir: str | Path, resume: bool = False, serial: bool = False,
+                 ray_address: str | None = None, progress: bool = True):
+        self.run_dir, self.progress = Path(run_dir), progress
+        if cfg.controller in ("fragments", "query"):
+            from hvc_core.highlevel.controllers import DEFAULT_FRAGMENTS, resolve_data_path
+            frag = resolve_data_path(cfg.fragments or DEFAULT_FRAGMENTS)
+            if not frag.is_file():
+                raise FileNotFoundError(f"--fragments {cfg.fragments}: no such fragment library")
+            cfg = HLConfig(**{**config_to_dict(cfg), "value_hidden": tuple(cfg.value_hidden),
+                              "encoder_channels": tuple(cfg.encoder_channels),
+                              "fragments": cfg.fragments or str(DEFAULT_FRAGMENTS.relative_to(DEFAULT_FRAGMENTS.parents[2])),
+                              "fragments_sha256": file_sha256(frag)})
+        existing = latest_checkpoint(self.run_dir) if resume else None
+        ck_dir = self.run_dir / "checkpoints"
+        if not resume and ck_dir.exists() and any(ck_dir.iterdir()):
+            raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
+        if existing is not None:
+            saved = hl_config_of(existing[1], existing[0])
+            diffs = config_differences(saved, cfg)
+            if diffs:
+                raise CheckpointError(f"{existing[0]}: config differs from the checkpoint's in {diffs}; "
+                                      "resume with the same config")
+            cfg = HLConfig(**{**config_to_dict(saved), "steps": cfg.steps, "actors": cfg.actors,
+                              "value_hidden": tuple(saved.value_hidden), "encoder_channels": tuple(saved.encoder_channels)})
+        init = self._init_source(cfg) if cfg.init_from and existing is None else None
+        self.cfg, self.cfg_dict = cfg, config_to_dict(cfg)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.run_dir / "config.json", {"kind": KIND, **self.cfg_dict})
+        torch.set_num_threads(1)
+        env, dec = build_env(cfg, cfg.seed)
+        self.agent = build_agent(cfg, env, dec, cfg.seed)
+        env.close()
+        self.learner = HLLearner(self.agent, cfg)
+        self.counters = {"env_steps": 0, "episodes": 0, "updates": 0, "learner_steps": 0, "last_log": 0,
+                         "last_ckpt": 0, "wall_seconds": 0.0}
+        replay_state = None
+        if existing is not None:
+            data = existing[1]
+            self.learner.load_state(data["learner"])
+            self.counters.update(read_counters(data["counters"]))
+            replay_state = data.get("replay")
+        elif init is not None:
+            self.learner.load_state(init["learner"], optimizer=False)
+            self.learner.updates = 0
+        n_actors = max(1, cfg.actors)
+        self.pool = _SerialPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"]) if serial else \
+            _RayPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"], ray_address)
+        self.version = 0
+        self.pool.publish(self.version, self._params())
+        self.replay = None
+        self._replay_state = replay_state
+        at = existing[1] if existing is not None else None
+        self.metrics = MetricsWriter(self.run_dir, resume_at=resume_point(at, "metrics"))
+        self.stop_requested = False
+        self._update_credit = 0.0
+
+    def _init_source(self, cfg: HLConfig) -> dict:
+        path = resolve_checkpoint(cfg.init_from)
+        data = load_checkpoint(path)
+        src = hl_config_of(data, path)
+        must = ("task", "controller", "fragments_sha256", "lstm", "value_hidden", "encoder_channels", "start")
+        diffs = [k for k in must if config_to_dict(src)[k] != config_to_dict(cfg)[k]]
+        if diffs:
+            raise CheckpointError(f"{cfg.init_from}: its agent was trained for another task/controller/network "
+                                  f"(differs in {diffs})")
+        return data
+
+    def _params(self) -> dict:
+        return {k: v.detach().clone() for k, v in self.agent.state_dict().items()}
+
+    # --- the loop -----------------------------------------------------------------------------
+    def request_stop(self, *_a) -> None:
+        self.stop_requested = True
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self):
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+
+    def train(self) -> dict:
+        with self._stop_on_signals():
+            return self._train()
+
+    def _insert(self, trajs: list) -> None:
+        if self.replay is None:
+            self.replay = TrajectoryReplay(self.cfg.replay_capacity, replay_spec(trajs[0]), self.cfg.seed)
+            if self._replay_state is not None:
+                st = self._replay_state
+                self.replay.load_state({"data": {k: v.numpy() for k, v in st["data"].items()},
+                                        **{k: int(st[k]) for k in ("size", "cursor", "added")}})
+        self.replay.add_many(trajs)
+
+    def _train(self) -> dict:
+        from tqdm import tqdm
+        cfg, c = self.cfg, self.counters
+        bar = tqdm(total=cfg.steps, initial=min(c["env_steps"], cfg.steps), unit="step", desc="train-hl",
+                   disable=not self.progress, dynamic_ncols=True)
+        w = {"episodes": [], "losses": [], "env_steps": 0, "actor_s": 0.0, "t0": time.perf_counter(),
+             "l0": c["learner_steps"]}
+        t_start = time.perf_counter() - c["wall_seconds"]
+        while c["env_steps"] < cfg.steps and not self.stop_requested:
+            for out in self.pool.gather(cfg.trajectories_per_call):
+                self._insert(out["trajectories"])
+                c["env_steps"] += out["env_steps"]
+                c["episodes"] += len(out["episodes"])
+                w["episodes"] += out["episodes"]
+                w["env_steps"] += out["env_steps"]
+                w["actor_s"] += out["seconds"]
+                bar.update(out["env_steps"])
+                if self.replay.size >= cfg.min_replay:
+                    self._update_credit += cfg.updates_per_trajectory * len(out["trajectories"])
+            while self._update_credit >= 1.0:
+                self._update_credit -= 1.0
+                w["losses"].append(self.learner.update(self.replay.sample(cfg.batch_size)))
+                c["updates"] += 1
+                c["learner_steps"] += cfg.batch_size * cfg.unroll
+                if c["updates"] % 10 == 0:
+                    self.version += 1
+                    self.pool.publish(self.version, self._params())
+            if c["env_steps"] - c["last_log"] >= cfg.log_every:
+                self._log(w, bar)
+                c["last_log"] = c["env_steps"]
+            if c["env_steps"] - c["last_ckpt"] >= cfg.checkpoint_every:
+                c["wall_seconds"] = time.perf_counter() - t_start
+                c["last_ckpt"] = c["env_steps"]
+                self.checkpoint()
+        bar.close()
+        if w["episodes"] or w["losses"]:
+            self._log(w, bar)
+        c["wall_seconds"] = time.perf_counter() - t_start
+        c["last_ckpt"] = c["env_steps"]
+        path = self.checkpoint()
+        return {"env_steps": c["env_steps"], "learner_steps": c["learner_steps"], "updates": c["updates"],
+                "episodes": c["episodes"], "wall_seconds": c["wall_seconds"], "checkpoint": str(path),
+                "stopped_early": c["env_steps"] < cfg.steps}
+
+    def _log(self, w: dict, bar) -> None:
+        c, now = self.counters, time.perf_counter()
+        row = {"learner_steps": c["learner_steps"], "env_steps": c["env_steps"], "episodes": c["episodes"],
+               "updates": c["updates"]}
+        eps = w["episodes"]
+        if eps:
+            row["episode_return"] = float(np.mean([e["return"] for e in eps]))
+            row["episode_length"] = float(np.mean([e["length"] for e in eps]))
+            row["task_measure"] = float(np.mean([e["measure"] for e in eps]))
+            row["decisions_per_episode"] = float(np.mean([e["decisions"] for e in eps]))
+            row["distinct_actions_per_episode"] = float(np.mean([e["distinct_actions"] for e in eps]))
+            row["fell_fraction"] = float(np.mean([e["fell"] for e in eps]))
+        for k in (w["losses"][0] if w["losses"] else {}):
+            row[k] = float(np.mean([x[k] for x in w["losses"]]))
+        dt = max(now - w["t0"], 1e-9)
+        row["actor_env_steps_per_s"] = w["env_steps"] / max(w["actor_s"], 1e-9)
+        row["env_steps_per_s"] = w["env_steps"] / dt
+        row["learner_transitions_per_s"] = (c["learner_steps"] - w["l0"]) / dt
+        row["replay_size"] = self.replay.size if self.replay is not None else 0
+        self.metrics.write(row)
+        if "episode_return" in row:
+            bar.set_postfix_str(f"R={row['episode_return']:.2f} len={row['episode_length']:.0f} "
+                                f"{row['env_steps_per_s']:.0f} env/s {row['learner_transitions_per_s']:.0f} lt/s")
+        w.update(episodes=[], losses=[], env_steps=0, actor_s=0.0, t0=now, l0=c["learner_steps"])
+
+    def checkpoint(self, with_replay: bool = True) -> Path:
+        payload = {"learner": self.learner.state(), "counters": dict(self.counters),
+                   "learner_steps": self.counters["learner_steps"], "agent_config": self._agent_cfg(),
+                   POSITIONS_KEY: positions(self.metrics)}
+        if with_replay and self.replay is not None:
+            rs = self.replay.state()
+            payload["replay"] = {"data": {k: torch.from_numpy(v) for k, v in rs["data"].items()},
+                                 "size": rs["size"], "cursor": rs["cursor"], "added": rs["added"]}
+        return save_checkpoint(self.run_dir, self.counters["env_steps"], payload, {"kind": KIND, **self.cfg_dict},
+                               keep=self.cfg.keep_checkpoints)
+
+    def _agent_cfg(self) -> dict:
+        import dataclasses
+        import json
+        return json.loads(json.dumps(dataclasses.asdict(self.agent.cfg)))
+
+    def close(self) -> None:
+        self.pool.close()
+        self.metrics.close()

@@ -1,0 +1,107 @@
+"""The high level end to end on small budgets: actors' unrolls, a learner update that
+trains the image encoder, train-hl with metrics and resume, eval-hl records that hold every
+field and re-simulate, and bad input refused."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hvc_core.highlevel.actor import HLActor
+from hvc_core.highlevel.config import config_to_dict, preset_config
+from hvc_core.highlevel.learner import HLLearner
+from hvc_core.training.actor import VariableSource
+
+
+def _hvc(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "hvc_core", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_unrolls_hold_decisions_states_and_padding():
+    cfg = preset_config("go_to_target", "fragments")
+    actor = HLActor(config_to_dict(cfg), 1, VariableSource())
+    out = actor.collect(8)
+    T = cfg.unroll
+    for u in out["trajectories"]:
+        assert u["proprio"].shape == (T + 1, 142) and u["action"].shape == (T,) and u["h0"].shape == (128,)
+        n = int(u["mask"].sum())
+        assert set(np.unique(u["mask"][n:])) <= {0.0} and u["mask"][:n].all()  # padding only at the end
+        assert u["decision"][0] == 1 or n < T or u["decision"].sum() >= 1
+        # fragments last 3 steps: decisions are 3 steps apart within an episode
+        d = np.flatnonzero(u["decision"][:n])
+        assert np.all(np.diff(d) == 3)
+        assert np.all(u["log_mu"][u["decision"] == 0] == 0) and np.all(u["log_mu"][u["decision"] == 1] < 0)
+    assert out["episodes"] and all(e["length"] > 0 for e in out["episodes"])
+
+
+def test_learner_update_trains_the_image_encoder():
+    cfg = preset_config("walls", "fragments", batch_size=4)
+    actor = HLActor(config_to_dict(cfg), 2, VariableSource())
+    res = actor.collect(4)
+    batch = {k: np.stack([t[k] for t in res["trajectories"]]) for k in res["trajectories"][0]}
+    assert batch["frame"].shape[1:] == (cfg.unroll + 1, 64, 64, 3) and batch["frame"].dtype == np.uint8
+    learner = HLLearner(actor.agent.__class__(actor.agent.cfg), cfg)
+    before = [p.detach().clone() for p in learner.agent.encoder.parameters()]
+    for _ in range(2):
+        info = learner.update(batch)
+    changed = [not torch.equal(a, b) for a, b in zip(before, learner.agent.encoder.parameters())]
+    assert all(changed) and np.isfinite(info["loss"])
+
+
+def test_train_resume_eval_record_resimulate(tmp_path):
+    run = tmp_path / "gtt"
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(run), "--steps", "1200",
+             "--serial", "--log-every", "300", "--checkpoint-every", "600", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    first = json.loads(r.stdout)
+    assert first["env_steps"] >= 1200 and first["learner_steps"] > 0
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(run), "--steps", "2000",
+             "--serial", "--resume", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    second = json.loads(r.stdout)
+    assert second["env_steps"] >= 2000 and second["learner_steps"] > first["learner_steps"]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [row["learner_steps"] for row in rows]
+    assert steps == sorted(steps) and all(k in rows[-1] for k in ("episode_return", "entropy", "value_loss",
+                                                                   "decisions_per_episode", "env_steps"))
+    # another task's run may not be resumed with this one's config
+    r = _hvc("train-hl", "--task", "walls", "--controller", "fragments", "--run", str(run), "--steps", "3000",
+             "--serial", "--resume")
+    assert r.returncode == 2 and "differs" in r.stderr and "task" in r.stderr
+    r = _hvc("eval-hl", str(run), "--episodes", "2", "--record", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["fragments_used"].endswith("/61") and out["episodes"] == 2
+    from hvc_core.highlevel.evaluate import resimulate
+    from hvc_core.runs.records import list_records, read_record
+    recs = list_records(run)
+    assert len(recs) == 2
+    rec = read_record(recs[0])
+    st, dc = rec["steps"], rec["decisions"]
+    for k in ("decision", "action", "reward", "proprio", "prev_reward", "prev_action", "h", "c", "qpos", "qvel",
+              "body_pos", "camera_pos", "camera_rot", "low_level_action"):
+        assert k in st and len(st[k]) == rec["attrs"]["length"], k
+    for k in ("value", "entropy", "probs", "log_prob", "step"):
+        assert k in dc and len(dc[k]) == int(st["decision"].sum()), k
+    assert len(rec["attrs"]["checkpoint_sha256"]) == 64 and len(rec["attrs"]["fragments_sha256"]) == 64
+    assert np.allclose(dc["probs"].sum(1), 1.0, atol=1e-5)
+    again = resimulate(rec)
+    assert again["same_start"]
+    np.testing.assert_allclose(again["rewards"], st["reward"], atol=1e-9)
+
+
+def test_bad_input_is_one_clear_line(tmp_path):
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "x"),
+             "--preset", "nope")
+    assert r.returncode == 2 and "valid: go_to_target" in r.stderr and not (tmp_path / "x").exists()
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fly", "--run", str(tmp_path / "x"))
+    assert r.returncode == 2 and "query" in r.stderr and not (tmp_path / "x").exists()
+    r = _hvc("eval-hl", "hvc_core/data/skills/run.pt", "--episodes", "1")
+    assert r.returncode == 2 and "not a high-level" in r.stderr and r.stderr.count("\n") == 1
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "y"),
+             "--init-from", "hvc_core/data/skills/run.pt", "--serial")
+    assert r.returncode == 2 and "not a high-level" in r.stderr
