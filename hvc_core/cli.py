@@ -703,8 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
     bref.set_defaults(func=cmd_bench_refine)
     from hvc_core.cli_tasks import add_parsers as add_task_parsers
     add_task_parsers(sub, bsub, CliError)
-    from hvc_core.cli_highlevel import add_parsers as add_highlevel_parsers
+    from hvc_core.cli_highlevel import add_bench_parser, add_parsers as add_highlevel_parsers
     add_highlevel_parsers(sub, CliError)
+    add_bench_parser(bsub)
     return p
 
 

@@ -95,3 +95,24 @@ def add_parsers(sub, CliError) -> None:
     e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=evaluate)
+
+
+def cmd_bench_hl(args) -> int:
+    from hvc_core.bench.hl_bench import bench_hl
+    out = bench_hl(seconds=args.seconds, warmup=args.warmup)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in out["rows"]:
+            print(f"{r['task']:<14} {r['controller']:<10} actors {r['actor_env_steps_per_s']:7.1f} env/s  learner "
+                  f"{r['learner_transitions_per_s']:7.1f} tr/s  ratio {r['learner_over_actor']:.2f}  "
+                  f"2/1 actors {r['scaling_2_over_1']:.2f}")
+    return 0
+
+
+def add_bench_parser(bsub) -> None:
+    b = bsub.add_parser("hl", help="high-level actors' env steps/s against the learner's transitions/s (1 and 2 Ray actors)")
+    b.add_argument("--seconds", type=float, default=30.0, help="measured wall time per configuration")
+    b.add_argument("--warmup", type=float, default=10.0)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_hl)

@@ -85,6 +85,19 @@ class _RayPool:
             self.pending[actor.collect.remote(per_call)] = actor
         return out
 
+    def poll(self, per_call) -> list:
+        """Whatever the actors have finished, without waiting (each is given more work)."""
+        for a in self.actors:
+            if a not in self.pending.values():
+                self.pending[a.collect.remote(per_call)] = a
+        done, _ = self.ray.wait(list(self.pending), num_returns=len(self.pending), timeout=0)
+        out = []
+        for ref in done:
+            actor = self.pending.pop(ref)
+            out.append(self.ray.get(ref))
+            self.pending[actor.collect.remote(per_call)] = actor
+        return out
+
     def close(self):
         for a in self.actors:
             self.ray.kill(a)
