@@ -105,3 +105,22 @@ def test_bad_input_is_one_clear_line(tmp_path):
     r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "y"),
              "--init-from", "hvc_core/data/skills/run.pt", "--serial")
     assert r.returncode == 2 and "not a high-level" in r.stderr
+
+
+@pytest.mark.parametrize("controller", ["query", "switching", "steerable", "end_to_end", "ball"])
+def test_every_head_trains_and_its_loss_is_finite(tmp_path, controller):
+    """A few hundred control steps of train-hl (serial) for each head: the learner updates,
+    its parameters move and every logged loss is finite."""
+    from hvc_core.highlevel.trainer import HLTrainer
+    cfg = preset_config("go_to_target", controller, steps=400, log_every=200, checkpoint_every=10_000, min_replay=4,
+                        batch_size=4, updates_per_trajectory=1.0, target_period=5)
+    tr = HLTrainer(cfg, tmp_path / controller, serial=True, progress=False)
+    before = {k: v.clone() for k, v in tr.agent.state_dict().items()}
+    res = tr.train()
+    tr.close()
+    assert res["updates"] > 0 and res["env_steps"] >= 400
+    moved = [k for k, v in tr.agent.state_dict().items() if v.dtype.is_floating_point and not torch.equal(v, before[k])]
+    assert any(k.startswith("core.") for k in moved) and any(k.startswith(("logits", "policy")) for k in moved)
+    rows = [json.loads(line) for line in (tmp_path / controller / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert losses and all(np.isfinite(losses))
