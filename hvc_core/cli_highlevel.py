@@ -48,13 +48,20 @@ def make_commands(CliError):
         return 0
 
     def cmd_eval_hl(args) -> int:
-        from hvc_core.highlevel.evaluate import evaluate
+        from hvc_core.highlevel.evaluate import AGENTS_DIR, evaluate, evaluate_zoo
         from hvc_core.runs.checkpoint import CheckpointError
         if args.episodes < 1:
             raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+        if bool(args.zoo) == bool(args.target):
+            raise CliError("give a run folder or checkpoint, or --zoo (the shipped agents), not both")
         try:
-            out = evaluate(args.target, episodes=args.episodes, seed=args.seed, record=args.record,
-                           progress=not args.json)
+            if args.zoo:
+                if not list(AGENTS_DIR.glob("*.pt")):
+                    raise CliError(f"no shipped agents in {AGENTS_DIR}")
+                out = evaluate_zoo(episodes=args.episodes, seed=args.seed, progress=not args.json)
+            else:
+                out = evaluate(args.target, episodes=args.episodes, seed=args.seed, record=args.record,
+                               progress=not args.json)
         except (CheckpointError, ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e).strip("'\"")) from None
         if args.json:
@@ -89,12 +96,20 @@ def add_parsers(sub, CliError) -> None:
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=train)
     e = sub.add_parser("eval-hl", help="evaluate a high-level agent; --record writes every episode (HDF5)")
-    e.add_argument("target", help="run folder or checkpoint")
+    e.add_argument("target", nargs="?", default=None, help="run folder or checkpoint")
+    e.add_argument("--zoo", action="store_true", help="every shipped agent (hvc_core/data/agents), beside its random floor")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=evaluate)
+    zoo = sub.choices.get("zoo")
+    if zoo is not None:  # `hvc zoo export-hl` beside `hvc zoo export`
+        zsub = next(a for a in zoo._actions if a.__class__.__name__ == "_SubParsersAction")
+        z = zsub.add_parser("export-hl", help="copy a high-level run's latest agent (no replay) into hvc_core/data/agents")
+        z.add_argument("run", help="high-level run folder or checkpoint")
+        z.add_argument("--name", required=True, help="<task>-<controller>, e.g. go_to_target-fragments")
+        z.set_defaults(func=make_export(CliError))
 
 
 def cmd_bench_hl(args) -> int:
@@ -108,6 +123,20 @@ def cmd_bench_hl(args) -> int:
                   f"{r['learner_transitions_per_s']:7.1f} tr/s  ratio {r['learner_over_actor']:.2f}  "
                   f"2/1 actors {r['scaling_2_over_1']:.2f}")
     return 0
+
+
+def make_export(CliError):
+    def cmd_zoo_export_hl(args) -> int:
+        from hvc_core.highlevel.evaluate import AGENTS_DIR
+        from hvc_core.highlevel.trainer import export_agent
+        from hvc_core.runs.checkpoint import CheckpointError
+        try:
+            out = export_agent(args.run, AGENTS_DIR / f"{args.name}.pt")
+        except (CheckpointError, FileNotFoundError) as e:
+            raise CliError(str(e)) from None
+        print(out)
+        return 0
+    return cmd_zoo_export_hl
 
 
 def add_bench_parser(bsub) -> None:

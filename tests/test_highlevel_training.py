@@ -72,6 +72,17 @@ def test_train_resume_eval_record_resimulate(tmp_path):
     r = _hvc("train-hl", "--task", "walls", "--controller", "fragments", "--run", str(run), "--steps", "3000",
              "--serial", "--resume")
     assert r.returncode == 2 and "differs" in r.stderr and "task" in r.stderr
+    # a shipped-style export (no replay) continues in a new run with its counters carried on
+    from hvc_core.highlevel.trainer import export_agent
+    shipped = export_agent(run, tmp_path / "agents" / "gtt.pt")
+    assert "replay" not in torch.load(shipped, weights_only=True)
+    assert (tmp_path / "agents" / "gtt.metrics.jsonl").is_file()
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "cont"),
+             "--init-from", str(shipped), "--critic-warmup", "5", "--steps", str(second["env_steps"] + 300),
+             "--serial", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    cont = json.loads(r.stdout)
+    assert cont["env_steps"] >= second["env_steps"] + 300 and cont["learner_steps"] > second["learner_steps"]
     r = _hvc("eval-hl", str(run), "--episodes", "2", "--record", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)

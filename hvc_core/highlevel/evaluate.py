@@ -19,6 +19,29 @@ from hvc_core.runs.checkpoint import load_checkpoint, resolve_checkpoint
 from hvc_core.runs.records import write_record
 
 
+AGENTS_DIR = Path(__file__).resolve().parents[1] / "data" / "agents"
+
+
+def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> dict:
+    """Every shipped agent on `episodes` episodes, beside the random floor of its task and
+    controller (the query head's floor is the random fragments policy), with the env steps
+    and wall time it was trained for."""
+    from hvc_core.highlevel.play import play
+    from hvc_core.runs.checkpoint import read_counters
+    rows = []
+    for path in sorted(AGENTS_DIR.glob("*.pt")):
+        row = evaluate(path, episodes=episodes, seed=seed, progress=progress)
+        counters = read_counters(load_checkpoint(path)["counters"])
+        floor = play(row["task"], "fragments" if row["controller"] == "query" else row["controller"],
+                     episodes=episodes, seed=seed, progress=False)
+        row.update(agent=path.stem, env_steps=counters["env_steps"], learner_steps=counters.get("learner_steps", 0),
+                   wall_seconds=counters.get("wall_seconds", 0.0), floor_mean_return=floor["mean_return"],
+                   floor_return_ci95=floor["return_ci95"],
+                   ci_above_floor=row["return_ci95"][0] > floor["return_ci95"][1])
+        rows.append(row)
+    return {"rows": rows, "episodes": episodes, "seed": seed}
+
+
 def load_agent(target: str | Path):
     """(agent, config, checkpoint path, env, decision env) of a high-level run or checkpoint."""
     path = resolve_checkpoint(target)

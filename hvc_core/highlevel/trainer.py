@@ -115,6 +115,26 @@ def hl_config_of(data: dict, path) -> HLConfig:
         raise CheckpointError(f"{path}: unreadable high-level config ({e})") from None
 
 
+def export_agent(run_or_checkpoint: str | Path, out: str | Path) -> Path:
+    """Copy a run's latest checkpoint without its replay to `out` (atomically), and its
+    metrics log beside it (`<out stem>.metrics.jsonl`)."""
+    import shutil
+    from hvc_core.io import atomic_path
+    src = resolve_checkpoint(run_or_checkpoint)
+    data = torch.load(src, map_location="cpu", weights_only=True)
+    hl_config_of(load_checkpoint(src), src)
+    data.pop("replay", None)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        torch.save(data, tmp)
+    metrics = src.parent.parent / "metrics.jsonl"
+    if metrics.is_file():
+        with atomic_path(out.with_suffix(".metrics.jsonl")) as tmp:
+            shutil.copyfile(metrics, tmp)
+    return out
+
+
 def replay_spec(sample: dict) -> dict:
     return {k: (np.asarray(v).shape, np.asarray(v).dtype) for k, v in sample.items()}
 
@@ -161,9 +181,14 @@ class HLTrainer:
             self.learner.load_state(data["learner"])
             self.counters.update(read_counters(data["counters"]))
             replay_state = data.get("replay")
-        elif init is not None:
-            self.learner.load_state(init["learner"], optimizer=False)
-            self.learner.updates = 0
+        elif init is not None:  # a run continued from another's agent (e.g. a shipped one): its
+            # agent, target and optimiser, and its counters so that the curves carry on; no replay
+            self.learner.load_state(init["learner"], optimizer=True)
+            self.learner.updates = 0  # the critic warm-up counts from here
+            src = read_counters(init["counters"])
+            for k in ("env_steps", "episodes", "updates", "learner_steps", "wall_seconds"):
+                self.counters[k] = src.get(k, self.counters[k])
+            self.counters["last_log"] = self.counters["last_ckpt"] = self.counters["env_steps"]
         n_actors = max(1, cfg.actors)
         self.pool = _SerialPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"]) if serial else \
             _RayPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"], ray_address)
@@ -297,6 +322,11 @@ class HLTrainer:
                                  "size": rs["size"], "cursor": rs["cursor"], "added": rs["added"]}
         return save_checkpoint(self.run_dir, self.counters["env_steps"], payload, {"kind": KIND, **self.cfg_dict},
                                keep=self.cfg.keep_checkpoints)
+
+    def export(self, path: str | Path) -> Path:
+        """The agent without its replay (policy, critic, target, optimiser, counters): what
+        ships in hvc_core/data/agents/ and what `--init-from` continues from."""
+        return export_agent(self.run_dir, path)
 
     def _agent_cfg(self) -> dict:
         import dataclasses
