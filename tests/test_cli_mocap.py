@@ -96,7 +96,7 @@ def test_corrupt_library_is_refused(tmp_path, mocap_dir):
     assert lib.read_bytes() == b"not hdf5"
 
 
-@pytest.mark.parametrize("cmd", [[], ["mocap"], ["mocap", "import"], ["mocap", "list"], ["mocap", "show"],
+@pytest.mark.parametrize("cmd", [[], ["mocap"], ["mocap", "import"], ["mocap", "mapping"], ["mocap", "list"], ["mocap", "show"],
                                  ["bench"], ["bench", "env"], ["bench", "train"], ["bench", "refine"], ["demo"], ["train-ll"],
                                  ["refine-ll"], ["eval-ll"],
                                  ["fragments"], ["fragments", "build"], ["fragments", "list"], ["app"], ["zoo"],

@@ -66,9 +66,11 @@ class _Skeleton:
             self.node_of.append(len(self.nodes) - 1)
             if p >= 0:
                 self.nodes[self.node_of[p]].children.append(len(self.nodes) - 1)
+        leaving = {joint.parent for k, joint in enumerate(bvh.joints)
+                   if joint.parent >= 0 and self.node_of[k] != self.node_of[joint.parent]}
         for j, joint in enumerate(bvh.joints):
             node = self.nodes[self.node_of[j]]
-            leaves = any(c.parent == j and self.node_of[k] != self.node_of[j] for k, c in enumerate(bvh.joints))
+            leaves = j in leaving
             if joint.end_site is not None and np.linalg.norm(joint.end_site) > eps:
                 node.tips.append(rest[j] + joint.end_site)
                 leaves = True
@@ -303,11 +305,23 @@ def mapping_text(guesses: list[Guess], source: str) -> str:
             f"#   {', '.join(MAPPED_BODIES[9:])}.",
             "# The joint for a body is the one whose bone starts where the body does (the hip joint",
             "# for lfemur, the knee for ltibia); 'root' must be mapped, at least 6 bodies in all."]
-    width = max([len(g.joint) + len(g.body) + 1 for g in guesses if g.joint] + [0])
-    lines = [f"{g.joint} {g.body}".ljust(width) + f"  # {g.why}" if g.joint else f"# {g.body}: not mapped ({g.why})"
-             for g in guesses]
+    width = max([len(g.joint) + len(g.body) + 1 for g in guesses if _writable(g.joint)] + [0])
+    lines = []
+    for g in guesses:
+        if _writable(g.joint):
+            lines.append(f"{g.joint} {g.body}".ljust(width) + f"  # {g.why}")
+        elif g.joint:
+            lines.append(f"# {g.body}: not mapped (joint {g.joint!r} has a space or '#' a mapping file cannot hold)")
+        else:
+            lines.append(f"# {g.body}: not mapped ({g.why})")
     return "\n".join(head + lines) + "\n"
 
 
+def _writable(joint: str | None) -> bool:
+    """A joint name a mapping line can hold (one token, no comment sign)."""
+    return bool(joint) and not re.search(r"[\s#]", joint)
+
+
 def as_mapping(guesses: list[Guess]) -> dict[str, str]:
-    return {g.joint: g.body for g in guesses if g.joint}
+    """The guesses as a mapping, as its file reads back."""
+    return {g.joint: g.body for g in guesses if _writable(g.joint)}
