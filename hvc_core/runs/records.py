@@ -79,7 +79,7 @@ def read_record(path: str | Path) -> dict:
             if g not in f:
                 raise RecordError(f"{path}: missing group {g!r}")
         out = {"attrs": attrs, "initial": {k: f["initial"][k][()] for k in f["initial"]},
-               "layout": zlib.decompress(f["layout"][()].tobytes()).decode(),
+               "layout": _inflate(f["layout"][()].tobytes(), path),
                "steps": {k: f["steps"][k][()] for k in f["steps"]},
                "decisions": {k: f["decisions"][k][()] for k in f["decisions"]}}
     n = int(attrs.get("length", -1))
@@ -91,6 +91,22 @@ def read_record(path: str | Path) -> dict:
         if len(v) != nd:
             raise RecordError(f"{path}: decisions/{k} has {len(v)} rows, the record has {nd} decision steps")
     return out
+
+
+MAX_LAYOUT_BYTES = 64 << 20  # an arena's MJCF is ~100 kB; a record may not ask for more than this
+
+
+def _inflate(data: bytes, path) -> str:
+    """The layout XML, decompressed to at most MAX_LAYOUT_BYTES (a damaged or hostile record
+    cannot ask for unbounded memory)."""
+    d = zlib.decompressobj()
+    try:
+        out = d.decompress(data, MAX_LAYOUT_BYTES)
+    except zlib.error as e:
+        raise RecordError(f"{path}: field 'layout' is not zlib data ({e})") from None
+    if d.unconsumed_tail:
+        raise RecordError(f"{path}: field 'layout' inflates past {MAX_LAYOUT_BYTES} bytes")
+    return out.decode()
 
 
 def _attr(v):
