@@ -103,6 +103,14 @@ def add_parsers(sub, CliError) -> None:
     e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=evaluate)
+    sw = sub.add_parser("sweep", help="a grid of train-hl runs x seeds from a spec file, in parallel on Ray; resumable")
+    sw.add_argument("spec", help="sweep spec (YAML), e.g. analyses/sweeps/fragment_length.yaml")
+    sw.add_argument("--out", default=None, help="sweep folder (default runs/sweeps/<name>)")
+    sw.add_argument("--actors", type=int, default=None, help="runs at once (default: the Ray CPUs)")
+    sw.add_argument("--ray-address", default=None)
+    sw.add_argument("--serial", action="store_true", help="one run after another in this process")
+    sw.add_argument("--json", action="store_true")
+    sw.set_defaults(func=make_sweep(CliError))
     zoo = sub.choices.get("zoo")
     if zoo is not None:  # `hvc zoo export-hl` beside `hvc zoo export`
         zsub = next(a for a in zoo._actions if a.__class__.__name__ == "_SubParsersAction")
@@ -137,6 +145,24 @@ def make_export(CliError):
         print(out)
         return 0
     return cmd_zoo_export_hl
+
+
+def make_sweep(CliError):
+    def cmd_sweep(args) -> int:
+        from analyses.sweep import SweepError, sweep
+        try:
+            index = sweep(args.spec, out=args.out, parallel=args.actors, ray_address=args.ray_address,
+                          serial=args.serial, progress=not args.json)
+        except SweepError as e:
+            raise CliError(str(e)) from None
+        if args.json:
+            print(json.dumps(index, indent=2))
+        else:
+            for r in index["runs"]:
+                print(f"{r['name']:<28} {r['status']}")
+        failed = [r for r in index["runs"] if r["status"] == "failed"]
+        return 1 if failed else 0
+    return cmd_sweep
 
 
 def add_bench_parser(bsub) -> None:

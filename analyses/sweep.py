@@ -1,0 +1,179 @@
+"""Sweeps (SPEC §9): a spec file → a grid of `train-hl` configurations × seeds, one run
+folder each under one sweep folder with an index, run in parallel on Ray; rerunning skips
+finished runs and resumes unfinished ones.
+
+Spec (YAML):
+
+    name: fragment_length            # the sweep folder is <out>/<name> unless given
+    task: go_to_target
+    controller: fragments
+    steps: 500000                    # env steps per run
+    seeds: [0, 1, 2]
+    grid:                            # every combination of these HLConfig fields
+      fragments: [hvc_core/data/fragments/core_len1.json, ...]
+    labels:                          # optional: a short name per grid value, for folders and plots
+      fragments: {hvc_core/data/fragments/core_len1.json: len1, ...}
+    set: {log_every: 10000}          # optional: fixed overrides for every run
+
+`index.json` lists every run: its folder, grid values, seed, label and status
+(pending / running / finished / failed), rewritten atomically as runs change state.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from pathlib import Path
+
+import yaml
+
+from hvc_core.io import read_json, write_json_atomic
+
+SPEC_KEYS = {"name", "task", "controller", "steps", "seeds", "grid", "labels", "set", "preset"}
+
+
+class SweepError(ValueError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRun:
+    name: str  # folder name inside the sweep
+    params: dict  # HLConfig overrides of this run (grid values and `set`)
+    seed: int
+    label: str
+
+
+def load_spec(path: str | Path) -> dict:
+    """Read and check a sweep spec; errors name the file and the field."""
+    from hvc_core.highlevel.config import HL_CONTROLLERS, HLConfig
+    from hvc_core.tasks import TASK_NAMES
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"{path}: no such sweep spec")
+    try:
+        spec = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise SweepError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(spec, dict):
+        raise SweepError(f"{path}: expected a mapping of fields, got {type(spec).__name__}")
+    unknown = sorted(set(spec) - SPEC_KEYS)
+    if unknown:
+        raise SweepError(f"{path}: unknown fields {unknown} (valid: {sorted(SPEC_KEYS)})")
+    for key in ("name", "task", "controller", "steps", "seeds"):
+        if key not in spec:
+            raise SweepError(f"{path}: missing field {key!r}")
+    if spec["task"] not in TASK_NAMES:
+        raise SweepError(f"{path}: field 'task' is {spec['task']!r} (valid: {', '.join(TASK_NAMES)})")
+    grid = spec.get("grid") or {}
+    controllers = grid.get("controller", [spec["controller"]])
+    for c in controllers:
+        if c not in HL_CONTROLLERS:
+            raise SweepError(f"{path}: controller {c!r} is not one of {', '.join(HL_CONTROLLERS)}")
+    fields = {f.name for f in dataclasses.fields(HLConfig)}
+    for k, v in {**grid, **(spec.get("set") or {})}.items():
+        if k not in fields:
+            raise SweepError(f"{path}: field 'grid/set.{k}' is not a train-hl config key")
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise SweepError(f"{path}: field 'grid.{k}' must be a non-empty list")
+    if not isinstance(spec["seeds"], list) or not all(isinstance(s, int) for s in spec["seeds"]):
+        raise SweepError(f"{path}: field 'seeds' must be a list of integers")
+    if not isinstance(spec["steps"], int) or spec["steps"] < 1:
+        raise SweepError(f"{path}: field 'steps' must be a positive integer")
+    return spec
+
+
+def expand(spec: dict) -> list[SweepRun]:
+    """Every grid combination × seed, with a folder name from the labels."""
+    grid = spec.get("grid") or {}
+    labels = spec.get("labels") or {}
+    keys = sorted(grid)
+    runs = []
+    for values in itertools.product(*(grid[k] for k in keys)) if keys else [()]:
+        params = dict(zip(keys, values))
+        parts = [str(labels.get(k, {}).get(v, Path(str(v)).stem if isinstance(v, str) else v)) for k, v in params.items()]
+        label = "-".join(parts) or spec["controller"]
+        for seed in spec["seeds"]:
+            runs.append(SweepRun(f"{label}-seed{seed}", {**(spec.get("set") or {}), **params}, int(seed), label))
+    return runs
+
+
+def run_config(spec: dict, run: SweepRun):
+    from hvc_core.highlevel.config import preset_config
+    params = dict(run.params)
+    controller = params.pop("controller", spec["controller"])
+    return preset_config(spec["task"], controller, spec.get("preset"), steps=spec["steps"], seed=run.seed, **params)
+
+
+def run_status(folder: Path, steps: int) -> str:
+    """finished (a checkpoint at ≥ steps), started (checkpoints, fewer steps) or pending."""
+    from hvc_core.runs.checkpoint import list_checkpoints
+    ckpts = list_checkpoints(folder)
+    if not ckpts:
+        return "pending"
+    done = int(ckpts[-1].stem.split("_")[1])
+    return "finished" if done >= steps else "started"
+
+
+def _train_one(spec: dict, run: SweepRun, folder: str) -> dict:
+    """One run to its end (resumed if it has checkpoints), serial inside its own process."""
+    import torch
+    from hvc_core.highlevel.trainer import HLTrainer
+    torch.set_num_threads(1)
+    resume = run_status(Path(folder), spec["steps"]) == "started"
+    tr = HLTrainer(run_config(spec, run), folder, resume=resume, serial=True, progress=False)
+    try:
+        return tr.train()
+    finally:
+        tr.close()
+
+
+def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | None = None,
+          ray_address: str | None = None, serial: bool = False, progress: bool = True) -> dict:
+    """Run (or continue) a sweep; returns its index."""
+    spec = load_spec(spec_path)
+    root = Path(out) if out is not None else Path("runs") / "sweeps" / spec["name"]
+    root.mkdir(parents=True, exist_ok=True)
+    runs = expand(spec)
+    index_path = root / "index.json"
+    index = {"name": spec["name"], "spec": spec, "runs": []}
+    for r in runs:
+        folder = root / r.name
+        index["runs"].append({"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
+                              "params": r.params, "status": run_status(folder, spec["steps"])})
+    write_json_atomic(index_path, index)
+    todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished"]
+
+    def mark(i, status, result=None):
+        index["runs"][i]["status"] = status
+        if result is not None:
+            index["runs"][i]["result"] = {k: v for k, v in result.items() if isinstance(v, (int, float, str, bool))}
+        write_json_atomic(index_path, index)
+
+    if serial or not todo:
+        for i, r in todo:
+            mark(i, "running")
+            try:
+                mark(i, "finished", _train_one(spec, r, str(root / r.name)))
+            except Exception as e:  # one failed run does not stop the sweep; the index says why
+                mark(i, "failed", {"error": f"{type(e).__name__}: {e}"})
+        return read_json(index_path, "sweep index")
+    from hvc_core.training.system import init_ray
+    ray = init_ray(ray_address)
+    remote = ray.remote(num_cpus=1)(_train_one)
+    pending = {}
+    queue = list(todo)
+    limit = parallel or max(1, int(ray.available_resources().get("CPU", 1)))
+    while queue or pending:
+        while queue and len(pending) < limit:
+            i, r = queue.pop(0)
+            pending[remote.remote(spec, r, str(root / r.name))] = i
+            mark(i, "running")
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            i = pending.pop(ref)
+            try:
+                mark(i, "finished", ray.get(ref))
+            except Exception as e:
+                mark(i, "failed", {"error": f"{type(e).__name__}: {str(e)[:300]}"})
+    return read_json(index_path, "sweep index")

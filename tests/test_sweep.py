@@ -1,0 +1,78 @@
+"""Sweeps: spec checking, the grid × seeds expansion, and rerunning a sweep skips finished
+runs and resumes unfinished ones."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from analyses.sweep import SweepError, expand, load_spec, run_status, sweep
+
+SPEC = """name: tiny
+task: go_to_target
+controller: fragments
+steps: {steps}
+seeds: [0, 1]
+grid:
+  fragments: [hvc_core/data/fragments/core_len3.json, hvc_core/data/fragments/core_len10.json]
+labels:
+  fragments: {{hvc_core/data/fragments/core_len3.json: len3, hvc_core/data/fragments/core_len10.json: len10}}
+set: {{log_every: 100, checkpoint_every: 150, min_replay: 4}}
+"""
+
+
+def test_shipped_specs_load_and_expand():
+    specs = sorted(Path("analyses/sweeps").glob("*.yaml"))
+    assert {p.stem for p in specs} >= {"fragment_length", "fragment_count", "redundant_extraneous",
+                                       "approaches_go_to_target"}
+    counts = {p.stem: len(expand(load_spec(p))) for p in specs}
+    assert counts["fragment_length"] == 12 and counts["fragment_count"] == 9 and counts["approaches_go_to_target"] == 9
+    runs = expand(load_spec("analyses/sweeps/approaches_go_to_target.yaml"))
+    assert sorted({r.params["controller"] for r in runs}) == ["fragments", "steerable", "switching"]
+    assert sorted({r.seed for r in runs}) == [0, 1, 2]
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("name: x\ntask: jump\ncontroller: fragments\nsteps: 10\nseeds: [0]\n", "field 'task'"),
+    ("name: x\ntask: walls\ncontroller: fragments\nsteps: 10\nseeds: [0]\ngrid: {lr: 3}\n", "non-empty list"),
+    ("name: x\ntask: walls\ncontroller: fragments\nsteps: 10\nseeds: [0]\ngrid: {speed: [1]}\n", "not a train-hl config"),
+    ("name: x\ntask: walls\ncontroller: fragments\nseeds: [0]\n", "missing field 'steps'"),
+    ("name: x\ntask: walls\ncontroller: fragments\nsteps: 10\nseeds: [0]\ncolour: red\n", "unknown fields"),
+])
+def test_bad_specs_name_the_field(tmp_path, bad, message):
+    p = tmp_path / "s.yaml"
+    p.write_text(bad)
+    with pytest.raises(SweepError, match=message):
+        load_spec(p)
+
+
+def test_rerun_skips_finished_and_resumes_unfinished(tmp_path):
+    spec = tmp_path / "s.yaml"
+    spec.write_text(SPEC.format(steps=200))
+    out = tmp_path / "sw"
+    index = sweep(spec, out=out, serial=True, progress=False)
+    assert [r["status"] for r in index["runs"]] == ["finished"] * 4
+    assert {r["name"] for r in index["runs"]} == {"len3-seed0", "len3-seed1", "len10-seed0", "len10-seed1"}
+    cfg = json.loads((out / "len10-seed1" / "config.json").read_text())
+    assert cfg["fragments"].endswith("core_len10.json") and cfg["seed"] == 1 and cfg["steps"] == 200
+    mtimes = {r["name"]: (out / r["name"] / "metrics.jsonl").stat().st_mtime_ns for r in index["runs"]}
+    again = sweep(spec, out=out, serial=True, progress=False)  # nothing to do
+    assert all((out / n / "metrics.jsonl").stat().st_mtime_ns == t for n, t in mtimes.items())
+    assert [r["status"] for r in again["runs"]] == ["finished"] * 4
+    spec.write_text(SPEC.format(steps=400))  # a bigger budget: every run is resumed, not restarted
+    assert run_status(out / "len3-seed0", 400) == "started"
+    more = sweep(spec, out=out, serial=True, progress=False)
+    assert [r["status"] for r in more["runs"]] == ["finished"] * 4
+    rows = [json.loads(line) for line in (out / "len3-seed0" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["env_steps"] for r in rows]
+    assert steps == sorted(steps) and steps[-1] >= 400 and steps[0] < 200  # one curve, continued
+
+
+def test_cli_bad_spec_is_one_line(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("name: [unclosed\n")
+    r = subprocess.run([sys.executable, "-m", "hvc_core", "sweep", str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not valid YAML" in r.stderr and r.stderr.count("\n") == 1
