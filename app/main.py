@@ -27,6 +27,7 @@ st.session_state["runs_dir"] = str(runs_dir())
 views = Path(__file__).resolve().parent / "views"
 page = st.navigation([st.Page(str(views / "runs.py"), title="Runs", icon=":material/monitoring:", default=True),
                       st.Page(str(views / "skills.py"), title="Skills", icon=":material/directions_run:",
-                              url_path="skills")])
+                              url_path="skills"),
+                      st.Page(str(views / "tasks.py"), title="Tasks", icon=":material/flag:", url_path="tasks")])
 st.sidebar.caption(f"runs folder: `{st.session_state['runs_dir']}`")
 page.run()

@@ -61,6 +61,27 @@ def make_cmd_tasks_play(CliError):
     return cmd_tasks_play
 
 
+def make_cmd_tasks_floors(CliError):
+    def cmd_tasks_floors(args) -> int:
+        """Every task × controller with a random high level: the table of random floors."""
+        from hvc_core.highlevel.controllers import CONTROLLERS
+        from hvc_core.highlevel.play import play
+        from hvc_core.io import write_json_atomic
+        from hvc_core.tasks import TASK_NAMES
+        if args.episodes < 1:
+            raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+        rows = [play(t, c, episodes=args.episodes, seed=args.seed, progress=not args.json)
+                for t in TASK_NAMES for c in CONTROLLERS]
+        out = {"policy": "random", "episodes": args.episodes, "seed": args.seed, "rows": rows}
+        if args.out:
+            write_json_atomic(args.out, out)
+        print(json.dumps(out, indent=2) if args.json else "\n".join(
+            f"{r['task']:<22} {r['controller']:<11} {r['mean_return']:8.2f}  [{r['return_ci95'][0]:.2f}, "
+            f"{r['return_ci95'][1]:.2f}]" for r in rows))
+        return 0
+    return cmd_tasks_floors
+
+
 def cmd_bench_tasks(args) -> int:
     from hvc_core.bench.tasks_bench import bench_tasks
     out = bench_tasks(steps=args.steps, vision_steps=args.vision_steps, tasks=args.tasks)
@@ -91,6 +112,12 @@ def add_parsers(sub, bsub, CliError) -> None:
     tp.add_argument("--video", default=None, help="mp4 of the first episodes (up to 300 steps): third-person | egocentric")
     tp.add_argument("--json", action="store_true")
     tp.set_defaults(func=make_cmd_tasks_play(CliError))
+    tf = tsub.add_parser("floors", help="random floors of every task x controller (hvc tasks play for each)")
+    tf.add_argument("--episodes", type=int, default=50)
+    tf.add_argument("--seed", type=int, default=0)
+    tf.add_argument("--out", default=None, help="write the table as JSON (e.g. hvc_core/data/floors.json)")
+    tf.add_argument("--json", action="store_true")
+    tf.set_defaults(func=make_cmd_tasks_floors(CliError))
     bt = bsub.add_parser("tasks", help="control steps/s of every task on hvc vs dm_control, same policy, resets included")
     bt.add_argument("--steps", type=int, default=600, help="control steps per proprioceptive row")
     bt.add_argument("--vision-steps", type=int, default=150, help="control steps per vision row (dm_control side)")

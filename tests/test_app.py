@@ -119,6 +119,10 @@ def test_pages_in_headless_chromium(runs_dir):
             assert page.locator("[data-testid='stException']").count() == 0
             assert page.get_by_text("Page not found").count() == 0
             page.screenshot(path=str(runs_dir / "skills.png"))
+            page.goto(f"http://127.0.0.1:{port}/tasks")
+            page.wait_for_selector("[data-testid='stVegaLiteChart']", timeout=120_000)
+            assert page.locator("[data-testid='stException']").count() == 0
+            assert "Tasks" in page.locator("h1").first.inner_text()
             browser.close()
     finally:
         proc.terminate()
@@ -126,3 +130,17 @@ def test_pages_in_headless_chromium(runs_dir):
     # the server went with it: nothing listens on the port any more
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", port), timeout=1).close()
+
+
+def test_tasks_page_apptest(runs_dir):
+    """The Tasks page lists the five tasks and, from the shipped floors table, a chart."""
+    at = _apptest(runs_dir)
+    at.switch_page("views/tasks.py")
+    at.run()
+    assert not at.exception
+    assert at.title[0].value == "Tasks"
+    tasks = at.dataframe[0].value
+    assert list(tasks["task"]) == ["go_to_target", "walls", "gaps", "forage", "heterogeneous_forage"]
+    from analyses.tasks import FLOORS
+    assert FLOORS.is_file()  # shipped
+    assert len(at.get("arrow_vega_lite_chart")) >= 1 or len(at.get("vega_lite_chart")) >= 1

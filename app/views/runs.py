@@ -21,7 +21,8 @@ metrics = sorted({m for n in chosen for m in metric_names(run_metrics(safe_run_p
 if not metrics:
     st.warning("These runs have no metrics yet.")
     st.stop()
-default = [m for m in ("reward_mean", "fraction_tracked", "eval_fraction_tracked") if m in metrics] or metrics[:1]
+default = [m for m in ("reward_mean", "fraction_tracked", "eval_fraction_tracked", "episode_return", "task_measure")
+           if m in metrics] or metrics[:1]
 for metric in st.multiselect("metrics (x-axis: learner steps = transitions processed)", metrics, default=default):
     data = overlay(root, chosen, metric)
     chart = alt.Chart(data).mark_line(point=len(data) < 60).encode(

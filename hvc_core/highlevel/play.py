@@ -26,6 +26,16 @@ def bootstrap_ci(values, level: float = 0.95, samples: int = 2000, seed: int = 0
     return [float(np.quantile(means, a)), float(np.quantile(means, 1 - a))]
 
 
+def repo_relative(path: str | Path) -> str:
+    """A path inside the repository as relative to it (shipped files name themselves so)."""
+    from hvc_core.highlevel.controllers import REPO_ROOT
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
 def random_action(dec, rng: np.random.Generator):
     """A uniform-random action: a permitted discrete action, or uniform in the box."""
     if dec.discrete:
@@ -76,7 +86,7 @@ def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragment
            "mean_length": float(np.mean(lengths)), "decisions_per_episode": float(np.mean(decisions)),
            t.measure_name: float(np.mean(measures))}
     if controller == "fragments":
-        out["fragments"] = str(dec.path)
+        out["fragments"] = repo_relative(dec.path)
     if video is not None:
         from hvc_core.mocap.playback import write_video
         write_video(Path(video), frames, 1.0 / 0.03)
