@@ -111,6 +111,13 @@ def add_parsers(sub, CliError) -> None:
     sw.add_argument("--serial", action="store_true", help="one run after another in this process")
     sw.add_argument("--json", action="store_true")
     sw.set_defaults(func=make_sweep(CliError))
+    rp = sub.add_parser("report", help="one self-contained HTML report (and PDF) of run and sweep folders")
+    rp.add_argument("folders", nargs="+", help="high-level or skill run folders, sweep folders")
+    rp.add_argument("--out", required=True, help="report.html")
+    rp.add_argument("--pdf", default=None, help="also print it to this PDF (headless Chromium)")
+    rp.add_argument("--title", default="hvc report")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=make_report(CliError))
     zoo = sub.choices.get("zoo")
     if zoo is not None:  # `hvc zoo export-hl` beside `hvc zoo export`
         zsub = next(a for a in zoo._actions if a.__class__.__name__ == "_SubParsersAction")
@@ -163,6 +170,22 @@ def make_sweep(CliError):
         failed = [r for r in index["runs"] if r["status"] == "failed"]
         return 1 if failed else 0
     return cmd_sweep
+
+
+def make_report(CliError):
+    def cmd_report(args) -> int:
+        from analyses.report import build_report
+        for f in args.folders:
+            if not Path(f).is_dir():
+                raise CliError(f"{f}: no such folder")
+        try:
+            res = build_report(args.folders, args.out, pdf=args.pdf, title=args.title)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        print(json.dumps(res, indent=2) if args.json else f"report: {res['html']}" +
+              (f"  pdf: {res['pdf']}" if "pdf" in res else ""))
+        return 0
+    return cmd_report
 
 
 def add_bench_parser(bsub) -> None:

@@ -1,0 +1,59 @@
+"""hvc report: every section is there with its figures or tables, the tables are written as
+CSV and LaTeX, and the PDF opens with a page (or more) per section."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from analyses.report import build_report, latex_table
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    from analyses.sweep import sweep
+    from hvc_core.highlevel.config import preset_config
+    from hvc_core.highlevel.evaluate import evaluate
+    from hvc_core.highlevel.trainer import HLTrainer
+    root = tmp_path_factory.mktemp("rep")
+    cfg = preset_config("go_to_target", "fragments", steps=400, log_every=100, checkpoint_every=10_000, min_replay=4)
+    tr = HLTrainer(cfg, root / "gtt", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    evaluate(root / "gtt", episodes=2, record=True, progress=False)
+    spec = root / "s.yaml"
+    spec.write_text("name: tiny\ntask: go_to_target\ncontroller: fragments\nsteps: 200\nseeds: [0, 1]\n"
+                    "set: {log_every: 50, checkpoint_every: 1000, min_replay: 4}\n")
+    sweep(spec, out=root / "sweep", serial=True, progress=False)
+    return root
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium not installed")
+def test_report_sections_tables_and_pdf(folders, tmp_path):
+    import pypdf
+    out = tmp_path / "report.html"
+    res = build_report([folders / "gtt", folders / "sweep"], out, pdf=tmp_path / "report.pdf")
+    text = out.read_text()
+    assert res["sections"] == ["floors", "run-gtt", "episodes-gtt", "sweep-tiny", "configs"]
+    sections = re.findall(r'<section id="([^"]+)">(.*?)</section>', text, flags=re.S)
+    assert [s for s, _ in sections] == res["sections"]
+    content = dict(sections)
+    assert content["run-gtt"].count("<img") == 2 and content["sweep-tiny"].count("<img") == 2
+    assert "<table" in content["floors"] and "<table" in content["episodes-gtt"] and "<pre>" in content["configs"]
+    assert "http://" not in text and "https://" not in text and "<script" not in text  # self-contained
+    for name in res["tables"]:
+        assert (Path(res["tables_dir"]) / f"{name}.csv").is_file()
+        tex = (Path(res["tables_dir"]) / f"{name}.tex").read_text()
+        assert "\\toprule" in tex and "\\bottomrule" in tex
+    pdf = pypdf.PdfReader(tmp_path / "report.pdf")
+    assert len(pdf.pages) >= len(res["sections"])
+    assert "Sweep tiny" in "".join(p.extract_text() for p in pdf.pages)
+
+
+def test_latex_table_escapes_and_formats():
+    import pandas as pd
+    tex = latex_table(pd.DataFrame({"task_name": ["go_to_target"], "mean": [0.12345]}), "a 95% CI")
+    assert "task\\_name & mean \\\\" in tex and "go\\_to\\_target & 0.123 \\\\" in tex and "95\\% CI" in tex
