@@ -484,6 +484,10 @@ def cmd_demo(args) -> int:
         write_video(out / "run_rollout.mp4", frames, r["clip"].frame_rate)
         print(f"\nrollout video (reference | physics) of the run skill from held-out start {start}: "
               f"{out / 'run_rollout.mp4'} ({r['steps']} steps{', fell' if r['fell'] else ''})")
+    from hvc_core.highlevel.demo import demo_high_level
+    report = demo_high_level(out, episodes=args.hl_episodes)
+    if report:
+        print(f"\nreport: {report['html']}" + (f"  (PDF: {report['pdf']})" if "pdf" in report else ""))
     print("\nOpen the dashboard with:  .venv/bin/hvc app   (then http://127.0.0.1:8501)")
     return 0
 
@@ -678,6 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--vision-steps", type=int, default=100)
     demo.add_argument("--episodes", type=int, default=5, help="evaluation episodes per shipped skill")
     demo.add_argument("--out", default="runs/demo", help="where the fragment library and video go")
+    demo.add_argument("--hl-episodes", type=int, default=3, help="recorded evaluation episodes per shipped agent")
     demo.set_defaults(func=cmd_demo)
 
     bench = sub.add_parser("bench", help="throughput benchmarks (ratios measured in one run)")
@@ -706,6 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     from hvc_core.cli_highlevel import add_bench_parser, add_parsers as add_highlevel_parsers
     add_highlevel_parsers(sub, CliError)
     add_bench_parser(bsub)
+    from hvc_core.cli_analyses import add_parsers as add_analyse_parsers
+    add_analyse_parsers(sub, CliError)
     return p
 
 

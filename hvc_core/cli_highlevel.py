@@ -61,7 +61,7 @@ def make_commands(CliError):
                 out = evaluate_zoo(episodes=args.episodes, seed=args.seed, progress=not args.json)
             else:
                 out = evaluate(args.target, episodes=args.episodes, seed=args.seed, record=args.record,
-                               progress=not args.json)
+                               progress=not args.json, out_dir=args.out)
         except (CheckpointError, ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e).strip("'\"")) from None
         if args.json:
@@ -101,6 +101,7 @@ def add_parsers(sub, CliError) -> None:
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")
+    e.add_argument("--out", default=None, help="folder whose episodes/ gets the records (default: the run's)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=evaluate)
     sw = sub.add_parser("sweep", help="a grid of train-hl runs x seeds from a spec file, in parallel on Ray; resumable")

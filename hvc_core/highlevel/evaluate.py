@@ -131,13 +131,14 @@ def run_episode(agent, cfg, env, dec, seed: int, record: bool = False, policy_se
 
 
 def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool = False, depth: bool = False,
-             progress: bool = True) -> dict:
-    """`depth`: keep the depth image too (always with `record` on a vision task)."""
+             progress: bool = True, out_dir: str | Path | None = None) -> dict:
+    """`depth`: keep the depth image too (always with `record` on a vision task). Records go
+    to `<out_dir>/episodes/` (default: the checkpoint's run folder)."""
     from tqdm import tqdm
     torch.set_num_threads(1)
     agent, cfg, path, env, dec = load_agent(target)
     env.depth = env.vision and (depth or record)  # recorded vision episodes keep their depth
-    run_dir = path.parent.parent
+    run_dir = Path(out_dir) if out_dir is not None else path.parent.parent
     ck_sha = file_sha256(path)
     rows, chosen = [], set()
     for i in tqdm(range(episodes), desc="eval-hl", disable=not progress, leave=False):
