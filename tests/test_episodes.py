@@ -39,3 +39,24 @@ def test_recorded_walls_episode_video_and_index(tmp_path):
     assert again["same_start"]
     np.testing.assert_allclose(again["rewards"], st["reward"], atol=1e-9)
     env.close()
+
+
+def test_recorded_state_is_the_observed_one():
+    """Each recorded step's physics state is the one its observation came from: the record's
+    proprioception at step t equals the proprioception of its recorded qpos/qvel."""
+    from hvc_core.highlevel.agent import agent_proprio
+    cfg = preset_config("go_to_target", "fragments")
+    env, dec = build_env(cfg, 0)
+    agent = build_agent(cfg, env, dec, 0)
+    _, rec = run_episode(agent, cfg, env, dec, seed=3, record=True)
+    st = rec["steps"]
+    assert np.array_equal(st["qpos"][0], rec["initial"]["qpos"])
+    for t in (1, len(st["qpos"]) - 1):
+        env.data.qpos[:], env.data.qvel[:] = st["qpos"][t], st["qvel"][t]
+        import mujoco
+        mujoco.mj_forward(env.model, env.data)
+        p = agent_proprio(env.observation())
+        s = env.sim.sim.proprio_slices
+        for k in ("joints_pos", "joints_vel", "appendages_pos", "world_zaxis"):
+            np.testing.assert_allclose(p[s[k]], st["proprio"][t][s[k]], atol=1e-5, err_msg=k)
+    env.close()

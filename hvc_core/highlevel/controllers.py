@@ -45,6 +45,7 @@ class Decision:
     decision_next: list  # True on the step after which the next decision is taken
     terminated: bool
     truncated: bool
+    snapshots: list = dataclasses.field(default_factory=list)  # after each step, when `snapshot` is set
 
     @property
     def done(self) -> bool:
@@ -72,6 +73,7 @@ class DecisionEnv:
     def __init__(self, env: TaskEnv):
         self.env = env
         self.last_observation: dict | None = None
+        self.snapshot = None  # a callable () -> dict run after every control step (evaluation records)
 
     @property
     def num_actions(self) -> int:
@@ -96,12 +98,14 @@ class DecisionEnv:
         if self.last_observation is None:
             raise RuntimeError("reset() before step()")
         plan = self._plan(action)
-        obs_list, rewards, acts, flags = [], [], [], []
+        obs_list, rewards, acts, flags, snaps = [], [], [], [], []
         terminated = truncated = False
         proprio = self.last_observation["proprioception"]
         for i, act_fn in enumerate(plan):
             a = np.asarray(act_fn(proprio), np.float64)
             res = self.env.step(a)
+            if self.snapshot is not None:
+                snaps.append(self.snapshot())
             obs_list.append(res.observation)
             proprio = res.observation["proprioception"]
             rewards.append(res.reward)
@@ -113,7 +117,7 @@ class DecisionEnv:
                 break
         self._after(len(rewards))
         self.last_observation = obs_list[-1]
-        return Decision(obs_list, rewards, np.array(acts), flags, terminated, truncated)
+        return Decision(obs_list, rewards, np.array(acts), flags, terminated, truncated, snaps)
 
     def _after(self, steps: int) -> None:
         """Controller state after a decision ran `steps` control steps."""

@@ -81,6 +81,12 @@ def run_episode(agent, cfg, env, dec, seed: int, record: bool = False, policy_se
         for k, v in kw.items():
             table.setdefault(k, []).append(np.asarray(v))
 
+    def snapshot() -> dict:
+        cam = env.camera()
+        return dict(qpos=env.data.qpos.copy(), qvel=env.data.qvel.copy(), body_pos=_body_positions(env),
+                    camera_pos=cam["position"], camera_rot=cam["rotation"])
+
+    dec.snapshot = snapshot if record else None
     while True:
         prev_r, prev_a, proprio = pol.prev_reward, pol.prev_action.copy(), agent_proprio(obs)
         h, c = pol.observe(obs)
@@ -88,24 +94,25 @@ def run_episode(agent, cfg, env, dec, seed: int, record: bool = False, policy_se
         if new:
             mask = dec.action_mask() if dec.discrete else None
             act = pol.act(mask)
+            before = snapshot() if record else None  # the state this decision's first observation shows
             d = dec.step(act["action"])
-            queue = list(zip(d.observations, d.rewards, d.decision_next, d.low_level_actions))
+            # the state each control step of the decision starts from: before it, then after each step
+            states = [before] + d.snapshots[:-1] if record else [None] * d.steps
+            queue = list(zip(d.observations, d.rewards, d.decision_next, d.low_level_actions, states))
             chosen.append(act["action"])
             if record:
                 keys = [k for k in ("probs", "mean", "sigma", "q", "query", "candidates", "candidate_q", "selected_key")
                         if k in act]
                 add(decisions, step=n, value=act["value"], entropy=act["entropy"], log_prob=act["log_prob"],
                     **{k: act[k] for k in keys})
+        nxt, r, flag, low, state = queue.pop(0)
         if record:
-            cam = env.camera()
             add(steps, decision=new, action=act["action"], proprio=proprio, prev_reward=prev_r, prev_action=prev_a,
-                h=h[0, 0].numpy(), c=c[0, 0].numpy(), qpos=env.data.qpos.copy(), qvel=env.data.qvel.copy(),
-                body_pos=_body_positions(env), camera_pos=cam["position"], camera_rot=cam["rotation"])
+                h=h[0, 0].numpy(), c=c[0, 0].numpy(), **state)
             if env.vision:
                 add(steps, frame=obs["egocentric"])
             if "depth" in obs:
                 add(steps, depth=np.clip(obs["depth"] * 1000.0, 0, 65535).astype(np.uint16))
-        nxt, r, flag, low = queue.pop(0)
         if record:
             add(steps, reward=r, low_level_action=low)
         pol.record(r, act["prev_action"] if new else None)
@@ -116,6 +123,7 @@ def run_episode(agent, cfg, env, dec, seed: int, record: bool = False, policy_se
             terminated, truncated = d.terminated, d.truncated
             break
         obs = nxt
+    dec.snapshot = None
     stats = {"return": ret, "length": n, "measure": env.measure(), "decisions": len(chosen),
              "chosen": [int(a) for a in chosen] if dec.discrete else [], "terminated": terminated}
     if not record:

@@ -1,0 +1,237 @@
+"""`hvc analyse <name> <run folders or record files…>`: the workbench's analyses of evaluation
+records (kept beside cli.py, which wires it in). Figures are rendered with numpy and written
+by imageio; every --out folder gets a summary.json with the records' provenance."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+ANALYSES = ("saliency", "transitions", "query_keys", "decisions")
+
+
+# --- output helpers ----------------------------------------------------------------------------
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def _png(path: Path, img: np.ndarray) -> None:
+    import imageio.v2 as imageio
+    from hvc_core.io import atomic_path
+    with atomic_path(path) as tmp:
+        imageio.imwrite(tmp, np.asarray(img, np.uint8), format="PNG")
+
+
+def _upscale(img: np.ndarray, scale: int) -> np.ndarray:
+    return np.repeat(np.repeat(img, scale, 0), scale, 1)
+
+
+def _heatmap(values: np.ndarray, scale: int, rows=(), cols=()) -> np.ndarray:
+    """A [0, 1] matrix as an RGB image, with white lines before the given rows and columns."""
+    from analyses.saliency import colourise
+    img = _upscale(colourise(values), scale)
+    for b in rows:
+        img[b * scale, :] = 255
+    for b in cols:
+        img[:, b * scale] = 255
+    return img
+
+
+def _scatter(groups: list[tuple[np.ndarray, tuple]], size: int = 480, dot: int = 3) -> np.ndarray:
+    """Points (n, 2) of each group as coloured dots on a white square, one shared scale."""
+    pts = np.concatenate([g for g, _ in groups if len(g)])
+    lo, hi = pts.min(0), pts.max(0)
+    span = np.where(hi - lo > 0, hi - lo, 1.0)
+    img = np.full((size, size, 3), 255, np.uint8)
+    for g, colour in groups:
+        for x, y in g:
+            c = int(dot + (x - lo[0]) / span[0] * (size - 1 - 2 * dot))
+            r = int(size - 1 - dot - (y - lo[1]) / span[1] * (size - 1 - 2 * dot))
+            img[max(r - dot, 0):r + dot + 1, max(c - dot, 0):c + dot + 1] = colour
+    return img
+
+
+def _name(rec: dict) -> str:
+    return f"{Path(rec['path']).parent.parent.name}_{rec['attrs'].get('seed', Path(rec['path']).stem)}"
+
+
+# --- the analyses --------------------------------------------------------------------------------
+def _saliency(records, args, out: Path | None) -> dict:
+    import torch
+    from analyses import saliency as S
+    from analyses.records_io import agent_of, one_checkpoint
+    torch.set_num_threads(1)
+    one_checkpoint(records)
+    agent = agent_of(records[0])
+    res = S.saliency_set(agent, records, method=args.method, target=args.target,
+                         clip_percentile=args.clip_percentile)
+    rows = []
+    for rec, r in zip(records, res):
+        rows.append({"record": rec["path"], "seed": rec["attrs"].get("seed"), "decisions": len(r["steps"]),
+                     "mean_saliency": float(r["maps"].mean()) if len(r["maps"]) else 0.0,
+                     "rebuild_log_prob_error": float(np.abs(r["log_prob"] - rec["decisions"]["log_prob"]).max())
+                     if len(r["steps"]) else 0.0})
+        if out is not None and len(r["maps"]):
+            name = _name(rec)
+            np.savez_compressed(out / f"saliency_{name}.npz", maps=r["maps"], raw=r["raw"], steps=r["steps"])
+            frames = rec["steps"]["frame"]
+            tiles = [np.concatenate([frames[t], S.overlay(frames[t], m)], 1) for t, m in zip(r["steps"], r["maps"])]
+            tiles = tiles[:16] + [np.zeros_like(tiles[0])] * (-len(tiles[:16]) % 4)
+            grid = np.concatenate([np.concatenate(tiles[i:i + 4], 1) for i in range(0, len(tiles), 4)], 0)
+            _png(out / f"saliency_{name}.png", _upscale(grid, 2))
+            S.saliency_video(rec, r["maps"], out / f"saliency_{name}.mp4", steps=r["steps"])
+    return {"method": args.method, "target": args.target, "clip": res[0]["clip"], "norm": res[0]["norm"],
+            "clip_percentile": args.clip_percentile, "log_prob_of": res[0]["log_prob_of"], "records": rows}
+
+
+def _one_library(records) -> dict:
+    from analyses.records_io import AnalysisInputError, library_of
+    first = records[0]["attrs"].get("fragments_sha256", "")
+    for r in records[1:]:
+        if r["attrs"].get("fragments_sha256", "") != first:
+            raise AnalysisInputError(f"{r['path']}: made with another fragment library than {records[0]['path']}")
+    return library_of(records[0])
+
+
+def _transitions(records, args, out: Path | None) -> dict:
+    from analyses import transitions as T
+    for r in records:
+        T.decided_fragments(r)  # other controllers are refused before their library is looked for
+    lib = _one_library(records)
+    d = T.transition_density(records, lib)
+    frags, counts = lib["fragments"], d["counts"]
+    clip_of = np.array([frags[p]["clip"] for p in d["positions"]])
+    index_of = np.array([frags[p]["index"] for p in d["positions"]])
+    src, dst = np.nonzero(counts)
+    same = clip_of[src] == clip_of[dst]
+    forward = same & (index_of[dst] == index_of[src] + 1)
+    n = max(d["transitions"], 1)
+    top = sorted(zip(src, dst), key=lambda sd: -counts[sd])[:10]
+    series = {_name(r): T.fragment_timeseries(r, lib) for r in records}
+    if out is not None:
+        _png(out / "transitions.png", _heatmap(d["density"], 6, d["boundaries"], d["boundaries"]))
+        np.savez_compressed(out / "transitions.npz", counts=counts, density=d["density"], order=d["order"])
+        where = np.empty(len(frags), int)
+        where[d["positions"]] = np.arange(len(frags))
+        ids = {f["id"]: p for p, f in enumerate(frags)}
+        for rec in records:
+            s = series[_name(rec)]
+            img = np.zeros((len(frags) + 2, len(rec["steps"]["reward"])))
+            img[where[[ids[f] for f in s["fragment"]]], s["step"]] = 1.0  # rows: fragments in clip/time order
+            img[-1, s["reward_steps"]] = 0.6  # reward events along the bottom
+            _png(out / f"timeseries_{_name(rec)}.png", _heatmap(img, 4, d["boundaries"]))
+    return {"fragments": len(frags), "transitions": d["transitions"],
+            "within_clip_share": float(counts[src[same], dst[same]].sum() / n),
+            "forward_in_clip_share": float(counts[src[forward], dst[forward]].sum() / n),
+            "top": [{"from": d["order"][a], "to": d["order"][b], "count": int(counts[a, b])} for a, b in top],
+            "clips": d["clips"], "usage": T.usage_table(records, lib),
+            "timeseries": series}
+
+
+def _query_keys(records, args, out: Path | None) -> dict:
+    from analyses import query_keys as Q
+    from analyses.records_io import checkpoint_of
+    Q.check_query_records(records)
+    lib = _one_library(records)
+    mean, std = Q.key_stats(checkpoint_of(records[0]))
+    r = Q.query_keys(records, lib, mean, std)
+    if out is not None:
+        queries = np.concatenate(r["queries_2d"]) if r["queries_2d"] else np.zeros((0, 2))
+        selected = np.concatenate(r["selected_2d"]) if r["selected_2d"] else np.zeros((0, 2))
+        _png(out / "query_keys.png", _scatter([(r["keys_2d"], (170, 170, 170)), (queries, (40, 90, 200)),
+                                               (selected, (220, 60, 30))]))
+        np.savez_compressed(out / "query_keys.npz", keys_2d=r["keys_2d"], queries_2d=queries, selected_2d=selected,
+                            components=r["components"])
+    return {"fragments_selected": r["fragments_selected"], "explained_variance_ratio": r["explained_variance_ratio"],
+            "queries": int(sum(len(q) for q in r["queries_2d"])),
+            "keys_2d": r["keys_2d"], "queries_2d": r["queries_2d"], "selected_2d": r["selected_2d"]}
+
+
+def _decisions(records, args, out: Path | None) -> dict:
+    from analyses.decisions import decisions_over_time
+    rows = []
+    for rec in records:
+        d = decisions_over_time(rec)
+        rows.append({"record": rec["path"], "seed": rec["attrs"].get("seed"), "head": d["head"],
+                     "decisions": len(d["step"]), "return": float(d["reward"].sum()),
+                     **{k: d[k] for k in ("step", "action", "value", "entropy", "reward")}})
+        shown = d.get("probs", d.get("candidate_q", d.get("mean")))
+        if out is not None and shown is not None and len(shown):
+            v = np.asarray(shown, float).T  # head outputs × decisions
+            v = (v - v.min()) / (v.max() - v.min()) if v.max() > v.min() else np.zeros_like(v)
+            _png(out / f"decisions_{_name(rec)}.png", _heatmap(v, 8))
+    return {"records": rows}
+
+
+RUNNERS = {"saliency": _saliency, "transitions": _transitions, "query_keys": _query_keys, "decisions": _decisions}
+
+
+def make_command(CliError):
+    def cmd_analyse(args) -> int:
+        from analyses.records_io import load_records, provenance
+        from analyses.saliency import METHODS, TARGETS
+        if args.name not in ANALYSES:
+            raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
+        if not args.inputs:
+            raise CliError(f"hvc analyse {args.name}: give run folders or record files")
+        if args.name != "saliency" and (args.method != "gradient" or args.target != "actor"):
+            raise CliError("--method and --target are for the saliency analysis")
+        if args.method not in METHODS:
+            raise CliError(f"--method {args.method}: unknown (valid: {', '.join(METHODS)})")
+        if args.target not in TARGETS:
+            raise CliError(f"--target {args.target}: unknown (valid: {', '.join(TARGETS)})")
+        if not 0 < args.clip_percentile <= 100:
+            raise CliError(f"--clip-percentile must be in (0, 100], got {args.clip_percentile}")
+        out = Path(args.out) if args.out else None
+        if out is not None and out.exists() and not out.is_dir():
+            raise CliError(f"--out {out}: exists and is not a folder")
+        try:
+            records = load_records(args.inputs)
+            if out is not None:
+                out.mkdir(parents=True, exist_ok=True)
+            result = RUNNERS[args.name](records, args, out)
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            raise CliError(str(e).strip("'\"")) from None
+        summary = _jsonable({"analysis": args.name, "provenance": provenance(records), **result})
+        if out is not None:
+            from hvc_core.io import atomic_path
+            with atomic_path(out / "summary.json") as tmp:
+                Path(tmp).write_text(json.dumps(summary, indent=2))
+        if args.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            prov = summary["provenance"]
+            print(f"{args.name}: {prov['episodes']} episodes from {len(prov['runs'])} run(s), commit {prov['commit'][:12]}")
+            for k, v in summary.items():
+                if k not in ("analysis", "provenance") and not isinstance(v, (list, dict)):
+                    print(f"  {k:<24} {v}")
+            if out is not None:
+                print(f"  figures and summary.json in {out}")
+        return 0
+
+    return cmd_analyse
+
+
+def add_parsers(sub, CliError) -> None:
+    a = sub.add_parser("analyse", help="analyses of evaluation records: " + " | ".join(ANALYSES))
+    a.add_argument("name", help=" | ".join(ANALYSES))
+    a.add_argument("inputs", nargs="*", help="run folders (all of <run>/episodes/*.h5) or record files")
+    a.add_argument("--json", action="store_true", help="print the summary as JSON")
+    a.add_argument("--out", default=None, help="folder for figures (PNG, mp4), arrays (npz) and summary.json")
+    a.add_argument("--method", default="gradient",
+                   help="saliency: gradient | perturbation | integrated_gradients | smoothgrad")
+    a.add_argument("--target", default="actor", help="saliency: actor (log π) | critic (V)")
+    a.add_argument("--clip-percentile", type=float, default=99.0,
+                   help="saliency: clip (and normalise) all maps at this percentile of their raw values")
+    a.set_defaults(func=make_command(CliError))
