@@ -177,10 +177,19 @@ def _episodes_section(rep: Report, run: Path) -> None:
     a = read_record(recs[0])["attrs"]
     df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("path",)} for r in rows])
     body = rep.table(f"episodes-{run.name}", df, f"Recorded episodes of {run.name}")
-    body += "".join(extra(run, recs) for extra in SECTION_HOOKS)
+    body += "".join(_hook_html(extra, run, recs) for extra in SECTION_HOOKS)
     rep.section(f"episodes-{run.name}", f"Recorded episodes: {run.name}", body,
                 f"checkpoint sha256 {a.get('checkpoint_sha256', '')[:16]}, {len(recs)} episodes, seeds "
                 f"{[r['seed'] for r in rows]}")
+
+
+def _hook_html(hook, run: Path, recs: list[Path]) -> str:
+    """An analysis' figure, or one line saying why it could not be drawn (the report goes on)."""
+    from analyses.records_io import AnalysisInputError
+    try:
+        return hook(run, recs)
+    except (AnalysisInputError, ValueError, KeyError) as e:
+        return f'<p class="prov">{html.escape(hook.__name__)}: {html.escape(str(e))}</p>'
 
 
 def _sweep_section(rep: Report, sweep: Path) -> None:
@@ -221,6 +230,7 @@ SECTION_HOOKS: list = []  # analyses that add to a run's recorded-episodes secti
 
 def build_report(folders: list[str | Path], out: str | Path, pdf: str | Path | None = None, title: str = "hvc report") -> dict:
     """Write the report (and its tables, and the PDF if asked); returns what it holds."""
+    import analyses.report_sections  # noqa: F401  (registers the analyses' figures)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rep = Report(out)

@@ -24,6 +24,12 @@ def folders(tmp_path_factory):
     tr.train()
     tr.close()
     evaluate(root / "gtt", episodes=2, record=True, progress=False)
+    cfg = preset_config("walls", "fragments", steps=150, log_every=50, checkpoint_every=10_000, min_replay=2,
+                        batch_size=2)
+    tr = HLTrainer(cfg, root / "walls", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    evaluate(root / "walls", episodes=1, record=True, progress=False)
     spec = root / "s.yaml"
     spec.write_text("name: tiny\ntask: go_to_target\ncontroller: fragments\nsteps: 200\nseeds: [0, 1]\n"
                     "set: {log_every: 50, checkpoint_every: 1000, min_replay: 4}\n")
@@ -35,13 +41,20 @@ def folders(tmp_path_factory):
 def test_report_sections_tables_and_pdf(folders, tmp_path):
     import pypdf
     out = tmp_path / "report.html"
-    res = build_report([folders / "gtt", folders / "sweep"], out, pdf=tmp_path / "report.pdf")
+    res = build_report([folders / "gtt", folders / "walls", folders / "sweep"], out, pdf=tmp_path / "report.pdf")
     text = out.read_text()
-    assert res["sections"] == ["floors", "run-gtt", "episodes-gtt", "sweep-tiny", "configs"]
+    assert res["sections"] == ["floors", "run-gtt", "episodes-gtt", "run-walls", "episodes-walls", "sweep-tiny",
+                               "configs"]
     sections = re.findall(r'<section id="([^"]+)">(.*?)</section>', text, flags=re.S)
     assert [s for s, _ in sections] == res["sections"]
     content = dict(sections)
     assert content["run-gtt"].count("<img") == 2 and content["sweep-tiny"].count("<img") == 2
+    # the analyses' figures of a go-to-target fragments agent: decisions and transitions (no
+    # frames or depth on go-to-target, so no saliency or 3-D), and no analysis failed
+    assert "decisions over time" in content["episodes-gtt"] and "transition density" in content["episodes-gtt"]
+    assert content["episodes-gtt"].count("<img") == 2 and "_html:" not in content["episodes-gtt"]
+    walls = content["episodes-walls"]  # a vision agent: saliency and the 3-D view too
+    assert "saliency" in walls and "3-D" in walls and walls.count("<img") == 4 and "_html:" not in walls
     assert "<table" in content["floors"] and "<table" in content["episodes-gtt"] and "<pre>" in content["configs"]
     assert "http://" not in text and "https://" not in text and "<script" not in text  # self-contained
     for name in res["tables"]:
