@@ -29,6 +29,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: pip install -r requirements.txt"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -r requirements.txt
+  # rliable 1.2 pins arch < 8, which does not import beside pandas 3; hvc uses its metrics and
+  # stratified bootstrap on arch 8 (analyses/comparison.py), so it is installed without its pins
+  .venv/bin/python -m pip install -q --no-deps rliable==1.2.0
   .venv/bin/python -m pip install -q --no-deps -e .
   echo "$want" > "$stamp"
 fi
