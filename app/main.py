@@ -28,6 +28,17 @@ views = Path(__file__).resolve().parent / "views"
 page = st.navigation([st.Page(str(views / "runs.py"), title="Runs", icon=":material/monitoring:", default=True),
                       st.Page(str(views / "skills.py"), title="Skills", icon=":material/directions_run:",
                               url_path="skills"),
-                      st.Page(str(views / "tasks.py"), title="Tasks", icon=":material/flag:", url_path="tasks")])
+                      st.Page(str(views / "tasks.py"), title="Tasks", icon=":material/flag:", url_path="tasks"),
+                      st.Page(str(views / "episodes.py"), title="Episodes", icon=":material/movie:", url_path="episodes"),
+                      st.Page(str(views / "saliency.py"), title="Saliency", icon=":material/visibility:",
+                              url_path="saliency"),
+                      st.Page(str(views / "transitions.py"), title="Transitions", icon=":material/grid_on:",
+                              url_path="transitions"),
+                      st.Page(str(views / "query_keys.py"), title="Query keys", icon=":material/scatter_plot:",
+                              url_path="query_keys"),
+                      st.Page(str(views / "ablations.py"), title="Ablations", icon=":material/tune:",
+                              url_path="ablations"),
+                      st.Page(str(views / "compare.py"), title="Compare", icon=":material/compare:", url_path="compare"),
+                      st.Page(str(views / "view3d.py"), title="3-D", icon=":material/view_in_ar:", url_path="view3d")])
 st.sidebar.caption(f"runs folder: `{st.session_state['runs_dir']}`")
 page.run()

@@ -1,0 +1,86 @@
+"""The workbench pages (Episodes, Saliency, Transitions, Query keys, Ablations, Compare, 3-D)
+in Streamlit's AppTest over a runs folder holding tiny recorded agents and a sweep: each
+opens without an exception and shows its chart, image or video; heavy work only on request."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def runs_dir(tmp_path_factory):
+    from analyses.sweep import sweep
+    from hvc_core.highlevel.config import preset_config
+    from hvc_core.highlevel.evaluate import evaluate
+    from hvc_core.highlevel.trainer import HLTrainer
+    root = tmp_path_factory.mktemp("wb")
+    for name, task, ctrl in (("walls-frag", "walls", "fragments"), ("gtt-query", "go_to_target", "query")):
+        cfg = preset_config(task, ctrl, steps=120, log_every=40, checkpoint_every=10_000, min_replay=2, batch_size=2)
+        tr = HLTrainer(cfg, root / name, serial=True, progress=False)
+        tr.train()
+        tr.close()
+        evaluate(root / name, episodes=1, record=True, progress=False)
+    spec = root / "s.yaml"
+    spec.write_text("name: tiny\ntask: go_to_target\ncontroller: fragments\nsteps: 120\nseeds: [0, 1]\n"
+                    "grid: {controller: [fragments, steerable]}\n"
+                    "set: {log_every: 40, checkpoint_every: 1000, min_replay: 2, batch_size: 2}\n")
+    sweep(spec, out=root / "sweeps" / "tiny", serial=True, progress=False)
+    return root
+
+
+def _app(runs_dir, page):
+    from streamlit.testing.v1 import AppTest
+    os.environ["HVC_RUNS_DIR"] = str(runs_dir)
+    at = AppTest.from_file(str(REPO / "app" / "main.py"), default_timeout=300)
+    at.switch_page(f"views/{page}.py")
+    at.run()
+    assert not at.exception, at.exception
+    return at
+
+
+def _charts(at):
+    return len(at.get("arrow_vega_lite_chart")) + len(at.get("vega_lite_chart"))
+
+
+def test_episodes_page(runs_dir):
+    at = _app(runs_dir, "episodes")
+    assert at.title[0].value == "Episodes" and _charts(at) >= 1
+    assert {"walls-frag", "gtt-query"} <= set(at.selectbox[0].options)
+    at.button[0].click().run()
+    assert not at.exception and len(at.get("video")) == 1
+
+
+def test_saliency_page_computes_on_request(runs_dir):
+    at = _app(runs_dir, "saliency")
+    assert at.title[0].value == "Saliency" and len(at.get("image")) == 0  # nothing computed yet
+    assert at.selectbox[0].options == ["walls-frag"]  # only the vision run
+    at.button[0].click().run()
+    assert not at.exception and len(at.get("image")) >= 1
+
+
+def test_transitions_query_keys_ablations_compare_pages(runs_dir):
+    at = _app(runs_dir, "transitions")
+    assert _charts(at) >= 1 and len(at.dataframe) == 1
+    at = _app(runs_dir, "query_keys")
+    assert _charts(at) >= 1 and at.metric[0].value.endswith("/61")
+    at = _app(runs_dir, "ablations")
+    assert _charts(at) >= 1
+    at = _app(runs_dir, "compare")
+    assert _charts(at) >= 1 and set(at.dataframe[0].value["group"]) == {"fragments", "steerable"}
+
+
+def test_3d_page_renders_on_request(runs_dir):
+    at = _app(runs_dir, "view3d")
+    assert len(at.get("image")) == 0
+    at.button[0].click().run()
+    assert not at.exception and len(at.get("image")) == 1
+
+
+def test_pages_with_empty_runs_folder_say_what_to_do(tmp_path):
+    for page in ("saliency", "query_keys", "ablations", "compare", "view3d"):
+        at = _app(tmp_path, page)
+        assert len(at.info) >= 1 or _charts(at) >= 1
