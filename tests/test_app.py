@@ -123,6 +123,19 @@ def test_pages_in_headless_chromium(runs_dir):
             page.wait_for_selector("[data-testid='stVegaLiteChart']", timeout=120_000)
             assert page.locator("[data-testid='stException']").count() == 0
             assert "Tasks" in page.locator("h1").first.inner_text()
+            # the workbench pages: each opens with no exception and shows a chart, an image, a
+            # video, a table or (with nothing of its kind to show) what to run to get it
+            shown = ("[data-testid='stVegaLiteChart'], [data-testid='stImage'], video, "
+                     "[data-testid='stDataFrame'], [data-testid='stAlert']")
+            for url, title in (("episodes", "Episodes"), ("saliency", "Saliency"), ("transitions", "Transitions"),
+                               ("query_keys", "Query keys"), ("ablations", "Ablations"), ("compare", "Compare"),
+                               ("view3d", "3-D")):
+                page.goto(f"http://127.0.0.1:{port}/{url}")
+                page.wait_for_selector(shown, timeout=120_000)
+                assert page.locator("[data-testid='stException']").count() == 0, url
+                assert page.get_by_text("Page not found").count() == 0, url
+                assert title in page.locator("h1").first.inner_text(), url
+                page.screenshot(path=str(runs_dir / f"{url}.png"))
             browser.close()
     finally:
         proc.terminate()
