@@ -65,6 +65,12 @@ def cmd_mocap_import(args) -> int:
     dup_in_args = sorted({i for i in ids if ids.count(i) > 1})
     if dup_in_args:
         raise CliError(f"clip ids {dup_in_args} are given more than once")
+    if args.mirror:
+        from hvc_core.mocap.mirror import mirror_id
+        ids = [j for i in ids for j in (i, mirror_id(i))]
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        if twice:
+            raise CliError(f"with --mirror, clip ids {twice} would be written twice (a file and another's mirror)")
     existing = [i for i in ids if i in library]
     if existing and not args.overwrite:
         raise CliError(f"{args.clip_library}: clip ids {existing} already exist (use --overwrite to replace them)")
@@ -76,10 +82,11 @@ def cmd_mocap_import(args) -> int:
         if folder not in manifests:
             manifests[folder] = read_manifest(folder)
         try:
-            clip = importer.import_file(p, manifests[folder].get(p.stem, ""))
+            category = manifests[folder].get(p.stem, "")
+            clips = importer.import_mirrored(p, category) if args.mirror else (importer.import_file(p, category),)
         except (BvhError, MappingError, ValueError) as e:
             raise CliError(f"{e} (library {args.clip_library} left unchanged)") from None
-        new[clip.id] = clip
+        new.update((c.id, c) for c in clips)
     library.update(new)
     save_library(args.clip_library, library)
     rows = [new[i].summary() for i in ids]
@@ -88,6 +95,42 @@ def cmd_mocap_import(args) -> int:
     else:
         _print_table(rows, _CLIP_COLS)
         print(f"{len(rows)} clip(s) written to {args.clip_library} ({len(library)} in the library)")
+    return 0
+
+
+def cmd_mocap_mirror(args) -> int:
+    """Add the left–right mirror `<id>_mirror` of clips already in a library."""
+    from hvc_core.mocap.clip_library import LibraryError, load_library, save_library
+    from hvc_core.mocap.mirror import ClipMirror, mirror_id
+    if not Path(args.clip_library).exists():
+        raise CliError(f"{args.clip_library}: library file not found")
+    try:
+        library = load_library(args.clip_library)
+    except LibraryError as e:
+        raise CliError(str(e)) from None
+    missing = [c for c in args.clips if c not in library]
+    if missing:
+        raise CliError(f"{args.clip_library}: no clip {missing[0]!r} (have: {', '.join(sorted(library))})")
+    ids = [mirror_id(c) for c in dict.fromkeys(args.clips)]
+    both = sorted(set(ids) & set(args.clips))
+    if both:
+        raise CliError(f"clips {both} are given together with their mirrors; give one of each pair")
+    existing = [i for i in ids if i in library]
+    if existing and not args.overwrite:
+        raise CliError(f"{args.clip_library}: clip ids {existing} already exist (use --overwrite to replace them)")
+    mirror = ClipMirror()
+    new = {}
+    for c in dict.fromkeys(args.clips):
+        m = mirror.mirror_clip(library[c])
+        new[m.id] = m
+    library.update(new)
+    save_library(args.clip_library, library)
+    rows = [new[i].summary() for i in ids]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        _print_table(rows, _CLIP_COLS)
+        print(f"{len(rows)} mirrored clip(s) written to {args.clip_library} ({len(library)} in the library)")
     return 0
 
 
@@ -522,8 +565,19 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--library", dest="clip_library", required=True, help="clip library file (HDF5) to create or extend")
     imp.add_argument("--mapping", help="file of 'bvh_joint humanoid_body' lines (default: the CMU mapping)")
     imp.add_argument("--overwrite", action="store_true", help="replace clips whose id already exists")
+    imp.add_argument("--mirror", action="store_true",
+                     help="also add each clip's left-right mirror, <id>_mirror (fit error against the mirrored BVH)")
     imp.add_argument("--json", action="store_true", help="print a JSON list of the imported clips")
     imp.set_defaults(func=cmd_mocap_import)
+    mir = msub.add_parser("mirror", help="add the left-right mirror <id>_mirror of clips in a library",
+                          description="Reflect clips of a library left<->right and add them as <id>_mirror. With no "
+                                      "BVH at hand, a mirror's fit error is the original's plus its distance from the "
+                                      "exact reflection (an upper bound); import with --mirror to measure it.")
+    mir.add_argument("clips", nargs="+", help="clip ids")
+    mir.add_argument("--library", dest="clip_library", required=True, help="clip library file (HDF5) to extend")
+    mir.add_argument("--overwrite", action="store_true", help="replace mirrors that already exist")
+    mir.add_argument("--json", action="store_true", help="print a JSON list of the mirrored clips")
+    mir.set_defaults(func=cmd_mocap_mirror)
     mp = msub.add_parser("mapping", help="write a starting joint mapping for a BVH file from another skeleton",
                          formatter_class=argparse.RawDescriptionHelpFormatter, epilog=MAPPING_FORMAT)
     mp.add_argument("bvh", help="BVH file whose hierarchy to map")

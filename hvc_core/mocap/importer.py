@@ -10,7 +10,7 @@ import numpy as np
 
 from hvc_core.mocap.bvh import Bvh, parse_bvh
 from hvc_core.mocap.clip import Clip, CycleConfig, ReferencePoser, blend_cycle, finite_difference_qvel, find_cycle
-from hvc_core.mocap.retarget import RetargetConfig, Retargeter
+from hvc_core.mocap.retarget import RetargetConfig, RetargetResult, Retargeter
 
 
 def drop_tpose(bvh: Bvh) -> tuple[Bvh, bool]:
@@ -51,8 +51,31 @@ class ClipImporter:
         self.retargeter = Retargeter(mapping, retarget)
         self.poser = ReferencePoser(self.retargeter.model)
         self.cycle = cycle
+        self._mirror = None  # built on the first mirrored import
 
     def import_file(self, path: str | Path, category: str = "") -> Clip:
+        return self._import(path, category)[0]
+
+    def import_mirrored(self, path: str | Path, category: str = "") -> tuple[Clip, Clip]:
+        """The clip and its left–right mirror `<id>_mirror` (hvc_core.mocap.mirror), whose fit
+        error is measured like the original's: the mirrored poses against the reflected BVH
+        joints (left and right swapped), over the same frames."""
+        from hvc_core.mocap.mirror import ClipMirror, counterpart
+        clip, res = self._import(path, category)
+        if self._mirror is None:
+            self._mirror = ClipMirror(self.retargeter.model)
+        unpaired = sorted(b for b in res.bodies if counterpart(b, self.retargeter.humanoid.body_ids) not in res.bodies)
+        if unpaired:
+            raise ValueError(f"{path}: the mapping has no counterpart for {unpaired}; cannot measure the mirror's fit")
+        m = self._mirror
+        targets = m.maps.world_points(res.targets, res.bodies)
+        err = np.linalg.norm(self.retargeter.body_positions(m.mirror_qpos(res.qpos), res.bodies) - targets, axis=-1)
+        err = err[clip.source_frames[0]:clip.source_frames[1]]
+        mirrored = m.mirror_clip(clip, (err.mean(axis=1), float(err.mean()), float(err.max())))
+        _check_finite(mirrored, path)
+        return clip, mirrored
+
+    def _import(self, path: str | Path, category: str = "") -> tuple[Clip, RetargetResult]:
         path = Path(path)
         bvh, _ = drop_tpose(parse_bvh(path))
         res = self.retargeter.retarget(bvh)
@@ -78,7 +101,7 @@ class ClipImporter:
         clip.fit_error_mean, clip.fit_error_max = float(body_err.mean()), float(body_err.max())
         clip.features = self.poser.features(clip.qpos, clip.qvel)
         _check_finite(clip, path)
-        return clip
+        return clip, res
 
 
 def _check_finite(clip: Clip, path: Path) -> None:
