@@ -135,3 +135,23 @@ def test_every_head_trains_and_its_loss_is_finite(tmp_path, controller):
     rows = [json.loads(line) for line in (tmp_path / controller / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in rows if "loss" in r]
     assert losses and all(np.isfinite(losses))
+
+
+def test_a_changed_fragment_library_is_refused(tmp_path):
+    """An agent is tied to its fragment library by sha256: evaluating it after the library
+    changed, or continuing it on another library, is refused with one line."""
+    import shutil
+    lib = tmp_path / "lib.json"
+    shutil.copyfile("hvc_core/data/fragments/core_len3.json", lib)
+    run = tmp_path / "r"
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--fragments", str(lib), "--run",
+             str(run), "--steps", "200", "--serial", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "other"),
+             "--fragments", "hvc_core/data/fragments/core_len5.json", "--init-from", str(run), "--serial")
+    assert r.returncode == 2 and "fragments_sha256" in r.stderr and not (tmp_path / "other" / "checkpoints").exists()
+    data = json.loads(lib.read_text())
+    data["fragments"][0]["rollout_reward"] = 0.123
+    lib.write_text(json.dumps(data))
+    r = _hvc("eval-hl", str(run), "--episodes", "1")
+    assert r.returncode == 2 and "another library" in r.stderr and r.stderr.count("\n") == 1
