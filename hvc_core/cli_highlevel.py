@@ -25,7 +25,9 @@ def make_commands(CliError):
             raise CliError("--init-from starts a new run; --resume continues one: give one of them")
         over = dict(steps=args.steps, actors=args.actors, seed=args.seed, fragments=args.fragments,
                     init_from=args.init_from, critic_warmup=args.critic_warmup, log_every=args.log_every,
-                    checkpoint_every=args.checkpoint_every)
+                    checkpoint_every=args.checkpoint_every, lr=args.lr, batch_size=args.batch_size)
+        if args.lr is not None and not args.lr > 0:
+            raise CliError(f"--lr must be positive, got {args.lr}")
         cfg = preset_config(args.task, args.controller, args.preset, **over)
         if args.ray_address and not args.serial:
             from hvc_core.training.system import RayClusterError, check_cluster
@@ -93,6 +95,8 @@ def add_parsers(sub, CliError) -> None:
     t.add_argument("--log-every", type=int, default=None)
     t.add_argument("--checkpoint-every", type=int, default=None)
     t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
+    t.add_argument("--batch-size", type=int, default=None, help="unrolls per learner update (default 16)")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=train)
     e = sub.add_parser("eval-hl", help="evaluate a high-level agent; --record writes every episode (HDF5)")
