@@ -155,8 +155,9 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
         rows.append(stats)
         chosen.update(stats["chosen"])
         if rec is not None:
-            rec["attrs"].update(checkpoint=str(path), checkpoint_sha256=ck_sha,
-                                fragments=str(getattr(dec, "path", "")),
+            from hvc_core.highlevel.play import repo_relative
+            rec["attrs"].update(checkpoint=repo_relative(path), checkpoint_sha256=ck_sha,
+                                fragments=repo_relative(dec.path) if hasattr(dec, "path") else "",
                                 fragments_sha256=file_sha256(dec.path) if hasattr(dec, "path") else "")
             write_record(run_dir / "episodes" / f"episode_{s}.h5", rec["attrs"], rec["initial"], rec["layout"],
                          rec["steps"], rec["decisions"])
