@@ -218,6 +218,17 @@ def _floors_section(rep: Report) -> None:
                 "hvc tasks floors --episodes 50 --seed 0")
 
 
+def _findings_section(rep: Report, runs: list[Path], sweeps: list[Path]) -> None:
+    """Whether each of the paper's findings holds on these runs (or why it is not measured)."""
+    from analyses.findings import findings
+    rows = findings(runs, sweeps)
+    df = pd.DataFrame([{"finding": r["finding"], "status": r["status"],
+                        "evidence": json.dumps({k: v for k, v in r.items() if k not in ("finding", "status")},
+                                               default=float)[:400]} for r in rows])
+    rep.section("findings", "The paper's findings on these runs", rep.table("findings", df, "Findings"),
+                "each from the runs and sweeps of this report; not tuned to make them hold")
+
+
 def _configs_section(rep: Report, runs: list[Path]) -> None:
     body = "".join(f"<h3>{html.escape(r.name)}</h3><pre>{html.escape((r / 'config.json').read_text())}</pre>"
                    for r in runs if (r / "config.json").is_file())
@@ -246,6 +257,7 @@ def build_report(folders: list[str | Path], out: str | Path, pdf: str | Path | N
         _episodes_section(rep, r)
     for s in sweeps:
         _sweep_section(rep, s)
+    _findings_section(rep, runs, sweeps)
     _configs_section(rep, runs)
     from hvc_core.io import atomic_path
     with atomic_path(out) as tmp:

@@ -68,7 +68,7 @@ def render_png(points: np.ndarray, colours: np.ndarray, path: str | Path, path_p
     import imageio.v2 as imageio
     import open3d as o3d
     r = o3d.visualization.rendering.OffscreenRenderer(width, height)
-    r.scene.set_background([1.0, 1.0, 1.0, 1.0])
+    r.scene.set_background([0.12, 0.12, 0.14, 1.0])  # the arena is mostly white and grey
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
     pc.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours, np.float64), 0, 1))

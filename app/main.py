@@ -40,5 +40,10 @@ page = st.navigation([st.Page(str(views / "runs.py"), title="Runs", icon=":mater
                               url_path="ablations"),
                       st.Page(str(views / "compare.py"), title="Compare", icon=":material/compare:", url_path="compare"),
                       st.Page(str(views / "view3d.py"), title="3-D", icon=":material/view_in_ar:", url_path="view3d")])
-st.sidebar.caption(f"runs folder: `{st.session_state['runs_dir']}`")
+_shown = Path(st.session_state["runs_dir"])
+try:  # inside the checkout: shown relative to it
+    _shown = _shown.relative_to(REPO)
+except ValueError:
+    pass
+st.sidebar.caption(f"runs folder: `{_shown}`")
 page.run()

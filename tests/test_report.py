@@ -44,7 +44,7 @@ def test_report_sections_tables_and_pdf(folders, tmp_path):
     res = build_report([folders / "gtt", folders / "walls", folders / "sweep"], out, pdf=tmp_path / "report.pdf")
     text = out.read_text()
     assert res["sections"] == ["floors", "run-gtt", "episodes-gtt", "run-walls", "episodes-walls", "sweep-tiny",
-                               "configs"]
+                               "findings", "configs"]
     sections = re.findall(r'<section id="([^"]+)">(.*?)</section>', text, flags=re.S)
     assert [s for s, _ in sections] == res["sections"]
     content = dict(sections)
@@ -64,6 +64,29 @@ def test_report_sections_tables_and_pdf(folders, tmp_path):
     pdf = pypdf.PdfReader(tmp_path / "report.pdf")
     assert len(pdf.pages) >= len(res["sections"])
     assert "Sweep tiny" in "".join(p.extract_text() for p in pdf.pages)
+
+
+def test_findings_say_holds_does_not_hold_or_not_measured(folders):
+    from analyses.findings import findings
+    rows = findings([folders / "gtt"], [folders / "sweep"])
+    assert [r["status"] in ("holds", "does not hold", "not measured") for r in rows] == [True] * 4
+    assert rows[0]["status"] == "not measured"  # the tiny sweep has no controller grid
+    assert rows[2]["status"] == "not measured"  # no query agent here
+    within = rows[3]
+    if within["status"] != "not measured":
+        assert 0.0 <= within["within_clip_share"] <= 1.0 and 0.0 < within["uniform_share"] < 1.0
+
+
+def test_within_clip_share_on_a_known_sequence():
+    from analyses.findings import within_clip
+    lib = {"fragments": [{"id": i, "clip": c, "index": j} for i, (c, j) in
+                         enumerate([("a", 0), ("a", 1), ("a", 2), ("b", 0)])]}
+    rec = {"attrs": {"controller": "fragments"},
+           "steps": {"action": [0, 1, 2, 0, 1, 2, 3] * 4, "decision": [1] * 28}}
+    r = within_clip([rec], lib)
+    # 27 transitions: per lap 0→1, 1→2 (in a), 2→0 (in a), 0→1 …; 2→3 and 3→0 leave the clip
+    assert r["transitions"] == 27 and abs(r["uniform_share"] - (0.75 ** 2 + 0.25 ** 2)) < 1e-12
+    assert abs(r["within_clip_share"] - 20 / 27) < 1e-12 and r["status"] == "holds"
 
 
 def test_latex_table_escapes_and_formats():
