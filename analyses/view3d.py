@@ -4,6 +4,9 @@ recorded camera intrinsics and pose, coloured by the frame's RGB or by a salienc
 exported as .ply and rendered offscreen to PNG."""
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -62,11 +65,32 @@ def write_ply(points: np.ndarray, colours: np.ndarray, path: str | Path) -> Path
     return path.with_suffix(".ply")
 
 
+@contextlib.contextmanager
+def _native_stdout_to_stderr():
+    """open3d's renderer (Filament) prints from native code to the process's stdout; keep
+    stdout for what the command prints (`--json`) by pointing file descriptor 1 at stderr."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def render_png(points: np.ndarray, colours: np.ndarray, path: str | Path, path_points: np.ndarray | None = None,
                width: int = 640, height: int = 480, eye=None, centre=None) -> Path:
     """Offscreen render (open3d, unlit points; the walker's path as a red line)."""
+    with _native_stdout_to_stderr():
+        return _render_png(points, colours, path, path_points, width, height, eye, centre)
+
+
+def _render_png(points, colours, path, path_points, width, height, eye, centre) -> Path:
     import imageio.v2 as imageio
     import open3d as o3d
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     r = o3d.visualization.rendering.OffscreenRenderer(width, height)
     r.scene.set_background([0.12, 0.12, 0.14, 1.0])  # the arena is mostly white and grey
     pc = o3d.geometry.PointCloud()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-ANALYSES = ("saliency", "transitions", "query_keys", "decisions")
+ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison")
 
 
 # --- output helpers ----------------------------------------------------------------------------
@@ -174,7 +174,47 @@ def _decisions(records, args, out: Path | None) -> dict:
     return {"records": rows}
 
 
-RUNNERS = {"saliency": _saliency, "transitions": _transitions, "query_keys": _query_keys, "decisions": _decisions}
+def _view3d(records, args, out: Path | None) -> dict:
+    from analyses.view3d import episode_cloud, render_png, trajectory, write_ply
+    rows = []
+    for rec in records:
+        if "depth" not in rec["steps"]:
+            raise ValueError(f"{rec['path']}: no recorded depth (a task without vision?)")
+        P, C = episode_cloud(rec, every=max(1, len(rec["steps"]["reward"]) // 10))
+        path = trajectory(rec)
+        row = {"record": rec["path"], "points": int(len(P)), "bounds_min": P.min(0), "bounds_max": P.max(0),
+               "path_length_m": float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1).sum())}
+        if out is not None:
+            row["ply"] = str(write_ply(P, C, out / f"scene_{_name(rec)}.ply"))
+            row["png"] = str(render_png(P, C, out / f"scene_{_name(rec)}.png", path_points=path))
+        rows.append(row)
+    return {"records": rows}
+
+
+RUNNERS = {"saliency": _saliency, "transitions": _transitions, "query_keys": _query_keys, "decisions": _decisions,
+           "view3d": _view3d}
+SWEEP_ANALYSES = ("ablations", "comparison")
+
+
+def _sweep_analysis(name: str, folders: list[str], out: Path | None) -> dict:
+    """Curves (mean ± s.e. over seeds, against learner and env steps) and final IQMs with
+    bootstrap CIs of each sweep folder."""
+    from analyses.comparison import curves, final_scores, iqm_table, sweep_groups
+    res = {}
+    for f in map(Path, folders):
+        if not (f / "index.json").is_file():
+            raise ValueError(f"{f}: not a sweep folder (no index.json; run `hvc sweep <spec>` first)")
+        g = sweep_groups(f)
+        res[f.name] = {"groups": {k: [p.name for p in v] for k, v in g.items()},
+                       "curves_learner_steps": curves(g, "episode_return", "learner_steps").to_dict("records"),
+                       "curves_env_steps": curves(g, "episode_return", "env_steps").to_dict("records"),
+                       "final_iqm": iqm_table(final_scores(g)).to_dict("records")}
+        if out is not None:
+            from analyses.report import grouped_curves_figure
+            for x in ("learner_steps", "env_steps"):
+                grouped_curves_figure(g, "episode_return", x, f"{f.name}").savefig(out / f"{name}_{f.name}_{x}.png",
+                                                                                  dpi=110, bbox_inches="tight")
+    return {"sweeps": res}
 
 
 def make_command(CliError):
@@ -196,6 +236,21 @@ def make_command(CliError):
         out = Path(args.out) if args.out else None
         if out is not None and out.exists() and not out.is_dir():
             raise CliError(f"--out {out}: exists and is not a folder")
+        if args.name in SWEEP_ANALYSES:
+            try:
+                if out is not None:
+                    out.mkdir(parents=True, exist_ok=True)
+                result = _sweep_analysis(args.name, args.inputs, out)
+            except (ValueError, FileNotFoundError, KeyError) as e:
+                raise CliError(str(e).strip("'\"")) from None
+            from analyses.records_io import git_commit
+            summary = _jsonable({"analysis": args.name, "provenance": {"commit": git_commit(), "sweeps": args.inputs},
+                                 **result})
+            if out is not None:
+                (out / "summary.json").write_text(json.dumps(summary, indent=2))
+            print(json.dumps(summary, indent=2) if args.json else
+                  f"{args.name}: {len(result['sweeps'])} sweep(s)" + (f"; figures in {out}" if out else ""))
+            return 0
         try:
             records = load_records(args.inputs)
             if out is not None:

@@ -55,3 +55,37 @@ def test_ply_and_png(record, tmp_path):
     png = render_png(P, C, tmp_path / "scene.png", path_points=traj, width=320, height=240)
     img = imageio.imread(png)
     assert img.shape == (240, 320, 3) and img.std() > 5
+
+
+def test_cli_view3d_and_comparison_json(record, tmp_path):
+    """`hvc analyse view3d` (records with depth) and `hvc analyse comparison` (a sweep
+    folder) print pure JSON with --json and write their figures with --out."""
+    import json
+    import subprocess
+    import sys
+    from hvc_core.runs.records import write_record
+    rec = {k: v for k, v in record.items() if k != "wall_0"}
+    rec["attrs"].update(checkpoint="none", checkpoint_sha256="", fragments="", fragments_sha256="")
+    run = tmp_path / "run"
+    write_record(run / "episodes" / "episode_4.h5", rec["attrs"], rec["initial"], rec["layout"], rec["steps"],
+                 rec["decisions"])
+    r = subprocess.run([sys.executable, "-m", "hvc_core", "analyse", "view3d", str(run), "--json", "--out",
+                        str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-1500:]
+    out = json.loads(r.stdout)
+    assert out["records"][0]["points"] > 1000 and (tmp_path / "out" / "scene_run_4.ply").is_file()
+    sweep = tmp_path / "sweep"
+    d = sweep / "a-seed0"
+    d.mkdir(parents=True)
+    (d / "metrics.jsonl").write_text("".join(json.dumps({"learner_steps": s, "env_steps": s, "episode_return": s / 10})
+                                             + "\n" for s in (0, 10, 20)))
+    (sweep / "index.json").write_text(json.dumps({"name": "x", "runs": [{"name": "a-seed0", "folder": "a-seed0",
+                                                                          "label": "a", "seed": 0}]}))
+    r = subprocess.run([sys.executable, "-m", "hvc_core", "analyse", "comparison", str(sweep), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-1500:]
+    res = json.loads(r.stdout)["sweeps"]["sweep"]
+    assert res["final_iqm"][0]["iqm"] == 1.0  # the mean of its last 3 logged returns and res["groups"] == {"a": ["a-seed0"]}
+    r = subprocess.run([sys.executable, "-m", "hvc_core", "analyse", "ablations", str(run)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2 and "not a sweep folder" in r.stderr
