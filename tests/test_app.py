@@ -126,7 +126,7 @@ def test_pages_in_headless_chromium(runs_dir):
             # the workbench pages: each opens with no exception and shows a chart, an image, a
             # video, a table or (with nothing of its kind to show) what to run to get it
             shown = ("[data-testid='stVegaLiteChart'], [data-testid='stImage'], video, "
-                     "[data-testid='stDataFrame'], [data-testid='stAlert']")
+                     "[data-testid='stDataFrame'], [data-testid='stAlert'], [data-testid='stButton']")
             for url, title in (("episodes", "Episodes"), ("saliency", "Saliency"), ("transitions", "Transitions"),
                                ("query_keys", "Query keys"), ("ablations", "Ablations"), ("compare", "Compare"),
                                ("view3d", "3-D")):

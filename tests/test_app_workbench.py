@@ -57,7 +57,9 @@ def test_episodes_page(runs_dir):
 def test_saliency_page_computes_on_request(runs_dir):
     at = _app(runs_dir, "saliency")
     assert at.title[0].value == "Saliency" and len(at.get("image")) == 0  # nothing computed yet
-    assert at.selectbox[0].options == ["walls-frag"]  # only the vision run
+    options = at.selectbox[0].options
+    assert "walls-frag" in options and "gtt-query" not in options  # vision runs only (and shipped ones)
+    at.selectbox[0].set_value("walls-frag").run()
     at.button[0].click().run()
     assert not at.exception and len(at.get("image")) >= 1
 
@@ -80,7 +82,15 @@ def test_3d_page_renders_on_request(runs_dir):
     assert not at.exception and len(at.get("image")) == 1
 
 
-def test_pages_with_empty_runs_folder_say_what_to_do(tmp_path):
-    for page in ("saliency", "query_keys", "ablations", "compare", "view3d"):
+def test_pages_with_empty_runs_folder_show_what_ships_or_what_to_do(tmp_path):
+    """With an empty runs folder, a page shows the shipped agents' episodes (a table, a
+    chart or its button) or, with nothing shipped of its kind, says what to run."""
+    from analyses.catalog import recorded_runs
+    shipped = recorded_runs(tmp_path)
+    assert {"shipped/go_to_target-fragments", "shipped/walls-fragments"} <= set(shipped)
+    for page in ("episodes", "saliency", "transitions", "query_keys", "ablations", "compare", "view3d"):
         at = _app(tmp_path, page)
-        assert len(at.info) >= 1 or _charts(at) >= 1
+        shows = _charts(at) + len(at.dataframe) + len(at.button)
+        assert len(at.info) >= 1 or shows >= 1, page
+        if page in ("episodes", "saliency", "transitions", "view3d"):
+            assert shows >= 1 and at.selectbox[0].options[0].startswith("shipped/"), page
