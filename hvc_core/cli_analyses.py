@@ -1,6 +1,8 @@
 """`hvc analyse <name> <run folders or record files…>`: the workbench's analyses of evaluation
 records (kept beside cli.py, which wires it in). Figures are rendered with numpy and written
-by imageio; every --out folder gets a summary.json with the records' provenance."""
+by imageio; every --out folder gets a summary.json with the records' provenance. Two take no
+records but re-simulate fragment switches: `switches` (survival by skill pair) and
+`switch SOURCE DEST` (one switch, a video with --out)."""
 from __future__ import annotations
 
 import json
@@ -8,7 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison")
+ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison", "switches",
+            "switch")
+SWITCH_ANALYSES = ("switches", "switch")
+SWITCH_OPTIONS = ("fragments", "trials", "follow", "dest", "seed")
 
 
 # --- output helpers ----------------------------------------------------------------------------
@@ -217,12 +222,57 @@ def _sweep_analysis(name: str, folders: list[str], out: Path | None) -> dict:
     return {"sweeps": res}
 
 
+def _switch_analysis(args, out: Path | None, CliError) -> dict:
+    """`switches`: survival matrix by skill pair (+ heatmaps); `switch S D`: one switch (+ video)."""
+    from analyses import switches as W
+    from hvc_core.skills.fragments import load_fragments
+    path = W.resolve_library(args.fragments)
+    follow = 30 if args.follow is None else args.follow
+    seed = 0 if args.seed is None else args.seed
+    if follow < 1:
+        raise CliError(f"--follow must be at least 1, got {follow}")
+    if args.name == "switches":
+        if args.inputs:
+            raise CliError(f"hvc analyse switches takes no run folders or records (got {' '.join(args.inputs)})")
+        trials = 8 if args.trials is None else args.trials
+        if trials < 1:
+            raise CliError(f"--trials must be at least 1, got {trials}")
+        dest = args.dest or "nearest"
+        if dest not in W.DEST_CHOICES:
+            raise CliError(f"--dest {dest}: unknown (valid: {', '.join(W.DEST_CHOICES)})")
+        r = W.switch_survival(path, trials=trials, follow=follow, seed=seed, dest=dest)
+        if out is not None:
+            cells = 48
+            _png(out / "switch_survival.png", _heatmap(r["survival"], cells))
+            _png(out / "switch_steps.png", _heatmap(r["mean_steps"] / follow, cells))
+        return r
+    if args.trials is not None or args.dest is not None:
+        raise CliError("--trials and --dest are for hvc analyse switches")
+    if len(args.inputs) != 2:
+        raise CliError(f"hvc analyse switch: give SOURCE and DEST fragment ids (got {len(args.inputs)} argument(s))")
+    lib = load_fragments(path)
+    ids = [W.check_fragment_id(lib, path, v, what) for what, v in zip(("source", "dest"), args.inputs)]
+    r = W.simulate_switch(path, ids[0], ids[1], follow=follow, seed=seed, frames=out is not None)
+    if out is not None:
+        video = out / f"switch_{ids[0]}_{ids[1]}.mp4"
+        W.switch_video(r, video)
+        r["video"] = str(video)
+    r.pop("frames", None)
+    r["provenance"] = W.provenance(path, lib, follow=follow, seed=seed)
+    return r
+
+
 def make_command(CliError):
     def cmd_analyse(args) -> int:
         from analyses.records_io import load_records, provenance
         from analyses.saliency import METHODS, TARGETS
         if args.name not in ANALYSES:
             raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
+        given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None]
+        if args.name not in SWITCH_ANALYSES and given:
+            raise CliError(f"{', '.join(given)}: for the switches and switch analyses")
+        if args.name in SWITCH_ANALYSES:
+            return _cmd_switch(args, CliError)
         if not args.inputs:
             raise CliError(f"hvc analyse {args.name}: give run folders or record files")
         if args.name != "saliency" and (args.method != "gradient" or args.target != "actor"):
@@ -278,10 +328,49 @@ def make_command(CliError):
     return cmd_analyse
 
 
+def _cmd_switch(args, CliError) -> int:
+    if args.method != "gradient" or args.target != "actor":
+        raise CliError("--method and --target are for the saliency analysis")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a folder")
+    try:
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        result = _switch_analysis(args, out, CliError)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise CliError(str(e).strip("'\"")) from None
+    summary = _jsonable({"analysis": args.name, **result})
+    if out is not None:
+        from hvc_core.io import atomic_path
+        with atomic_path(out / "summary.json") as tmp:
+            Path(tmp).write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif args.name == "switches":
+        p = summary["provenance"]
+        print(f"switches: {p['trials']} trials per skill pair, {p['follow']} steps after the switch, dest "
+              f"{p['dest']}, commit {p['commit'][:12]}")
+        print("  survival (rows: source skill, columns: dest skill)")
+        print("  " + " " * 12 + "".join(f"{c:>12}" for c in summary["cols"]))
+        for name, row in zip(summary["rows"], summary["survival"]):
+            print(f"  {name:<12}" + "".join(f"{v:>12.2f}" for v in row))
+    else:
+        s = summary
+        print(f"switch {s['source']} ({s['source_skill']}, {s['source_clip']}, phase {s['source_phase']:.3f}) → "
+              f"{s['dest']} ({s['dest_skill']}, {s['dest_clip']}, phase {s['dest_phase']:.3f}): "
+              f"{s['steps']}/{s['follow']} steps after the switch, {'fell' if s['fell'] else 'did not fall'}"
+              f" ({s['ended']})")
+    if out is not None and not args.json:
+        print(f"  figures and summary.json in {out}")
+    return 0
+
+
 def add_parsers(sub, CliError) -> None:
     a = sub.add_parser("analyse", help="analyses of evaluation records: " + " | ".join(ANALYSES))
     a.add_argument("name", help=" | ".join(ANALYSES))
-    a.add_argument("inputs", nargs="*", help="run folders (all of <run>/episodes/*.h5) or record files")
+    a.add_argument("inputs", nargs="*", help="run folders (all of <run>/episodes/*.h5) or record files; "
+                   "switch: SOURCE DEST fragment ids")
     a.add_argument("--json", action="store_true", help="print the summary as JSON")
     a.add_argument("--out", default=None, help="folder for figures (PNG, mp4), arrays (npz) and summary.json")
     a.add_argument("--method", default="gradient",
@@ -289,4 +378,11 @@ def add_parsers(sub, CliError) -> None:
     a.add_argument("--target", default="actor", help="saliency: actor (log π) | critic (V)")
     a.add_argument("--clip-percentile", type=float, default=99.0,
                    help="saliency: clip (and normalise) all maps at this percentile of their raw values")
+    a.add_argument("--fragments", default=None,
+                   help="switches, switch: the fragment library (default: the shipped one)")
+    a.add_argument("--trials", type=int, default=None, help="switches: source fragments per skill pair (default 8)")
+    a.add_argument("--follow", type=int, default=None,
+                   help="switches, switch: control steps followed after the switch (default 30)")
+    a.add_argument("--dest", default=None, help="switches: dest fragment nearest by key | random (default nearest)")
+    a.add_argument("--seed", type=int, default=None, help="switches, switch: seed (default 0)")
     a.set_defaults(func=make_command(CliError))
