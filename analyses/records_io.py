@@ -22,12 +22,13 @@ def sha256_of(path: str | Path) -> str:
 
 
 def record_paths(targets: list[str | Path]) -> list[Path]:
-    """Record files named by `targets`: a run folder means all of `<run>/episodes/*.h5`."""
+    """Record files named by `targets`: a run folder means all of `<run>/episodes/*.h5`, an
+    episodes folder its own `episode_*.h5`."""
     from hvc_core.runs.records import list_records
     out: list[Path] = []
     for t in map(Path, targets):
         if t.is_dir():
-            found = list_records(t)
+            found = list_records(t) or sorted(t.glob("episode_*.h5"))
             if not found:
                 raise AnalysisInputError(f"{t}: no evaluation records in {t / 'episodes'} "
                                          f"(record some with: hvc eval-hl {t} --record)")

@@ -52,21 +52,35 @@ class DecisionInput:
         if agent.encoder is None or "frame" not in steps:
             raise ValueError(f"{record.get('path', 'record')}: saliency needs the egocentric frame; task "
                              f"{record['attrs'].get('task')!r} has no camera")
-        self.agent, self.i = agent, i
-        self.t = t = int(dec["step"][i])
-        f32 = torch.float32
-        self.proprio = torch.as_tensor(steps["proprio"][t], dtype=f32)
-        self.prev_reward = torch.tensor(float(steps["prev_reward"][t]), dtype=f32)
-        self.prev_action = torch.as_tensor(steps["prev_action"][t], dtype=f32)
-        self.state = (torch.as_tensor(steps["h"][t], dtype=f32), torch.as_tensor(steps["c"][t], dtype=f32))
-        self.frame = torch.as_tensor(steps["frame"][t], dtype=f32)
-        self.action = steps["action"][t]
+        t = int(dec["step"][i])
         head = agent.cfg.head
-        if head == "categorical":
-            self.mask = torch.as_tensor(dec["probs"][i] > 0)
-        elif head == "query":
-            self.candidates = torch.as_tensor(dec["candidates"][i])
-            hit = np.flatnonzero(dec["candidates"][i] == int(self.action))
+        self._bind(agent, i, t, steps["proprio"][t], steps["prev_reward"][t], steps["prev_action"][t],
+                   (steps["h"][t], steps["c"][t]), steps["frame"][t], steps["action"][t],
+                   dec["probs"][i] > 0 if head == "categorical" else None,
+                   dec["candidates"][i] if head == "query" else None)
+
+    @classmethod
+    def of_step(cls, agent, proprio, prev_reward, prev_action, state, frame, action, mask=None, candidates=None):
+        """A decision outside any record (a live rollout): the agent's inputs at the step, the
+        LSTM state (h, c) before it, the frame, the action to explain and (categorical) the
+        action mask or (query) the candidates it was drawn from."""
+        x = cls.__new__(cls)
+        x._bind(agent, -1, -1, proprio, prev_reward, prev_action, state, frame, action, mask, candidates)
+        return x
+
+    def _bind(self, agent, i, t, proprio, prev_reward, prev_action, state, frame, action, mask, candidates):
+        f32 = torch.float32
+        self.agent, self.i, self.t = agent, i, t
+        self.proprio = torch.as_tensor(np.asarray(proprio), dtype=f32)
+        self.prev_reward = torch.tensor(float(prev_reward), dtype=f32)
+        self.prev_action = torch.as_tensor(np.asarray(prev_action), dtype=f32)
+        self.state = tuple(torch.as_tensor(np.asarray(s), dtype=f32).reshape(-1) for s in state)
+        self.frame = torch.as_tensor(np.asarray(frame), dtype=f32)
+        self.action = action
+        self.mask = None if mask is None else torch.as_tensor(np.asarray(mask, bool))
+        if candidates is not None:
+            self.candidates = torch.as_tensor(np.asarray(candidates))
+            hit = np.flatnonzero(np.asarray(candidates) == int(action))
             if not len(hit):
                 raise ValueError(f"decision {i}: the selected fragment is not among the recorded candidates")
             self.selected = int(hit[0])

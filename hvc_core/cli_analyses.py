@@ -2,7 +2,8 @@
 records (kept beside cli.py, which wires it in). Figures are rendered with numpy and written
 by imageio; every --out folder gets a summary.json with the records' provenance. Two take no
 records but re-simulate fragment switches: `switches` (survival by skill pair) and
-`switch SOURCE DEST` (one switch, a video with --out)."""
+`switch SOURCE DEST` (one switch, a video with --out); `occlusion` re-runs the records' episodes
+closed loop with the salient region of every frame occluded (analyses/occlusion.py)."""
 from __future__ import annotations
 
 import json
@@ -11,9 +12,10 @@ from pathlib import Path
 import numpy as np
 
 ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison", "switches",
-            "switch")
+            "switch", "occlusion")
 SWITCH_ANALYSES = ("switches", "switch")
 SWITCH_OPTIONS = ("fragments", "trials", "follow", "dest", "seed")
+OCCLUSION_OPTIONS = ("fraction", "seed")
 
 
 # --- output helpers ----------------------------------------------------------------------------
@@ -196,8 +198,27 @@ def _view3d(records, args, out: Path | None) -> dict:
     return {"records": rows}
 
 
+def _occlusion(records, args, out: Path | None) -> dict:
+    """Per record: closed-loop runs unoccluded, salient-occluded and control-occluded; with
+    --out, a PNG per record of the decision frames each run saw (rows: the conditions)."""
+    import torch
+    from analyses.occlusion import CONDITIONS, occlusion_check
+    torch.set_num_threads(1)
+    r = occlusion_check(None, records, fraction=0.1 if args.fraction is None else args.fraction,
+                        seed=0 if args.seed is None else args.seed, keep_frames=out is not None)
+    for rec, row in zip(records, r["records"]):
+        frames = {c: row[c].pop("frames", None) for c in CONDITIONS}
+        if out is not None:
+            strips = [frames[c][np.asarray(row[c]["steps"], int)] for c in CONDITIONS]
+            n = min(8, *(len(s) for s in strips))
+            if n:
+                _png(out / f"occlusion_{_name(rec)}.png",
+                     _upscale(np.concatenate([np.concatenate(list(s[:n]), 1) for s in strips], 0), 2))
+    return r
+
+
 RUNNERS = {"saliency": _saliency, "transitions": _transitions, "query_keys": _query_keys, "decisions": _decisions,
-           "view3d": _view3d}
+           "view3d": _view3d, "occlusion": _occlusion}
 SWEEP_ANALYSES = ("ablations", "comparison")
 
 
@@ -268,9 +289,14 @@ def make_command(CliError):
         from analyses.saliency import METHODS, TARGETS
         if args.name not in ANALYSES:
             raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
-        given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None]
+        given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None
+                 and not (args.name == "occlusion" and o in OCCLUSION_OPTIONS)]
         if args.name not in SWITCH_ANALYSES and given:
             raise CliError(f"{', '.join(given)}: for the switches and switch analyses")
+        if args.name != "occlusion" and args.fraction is not None:
+            raise CliError("--fraction is for the occlusion analysis")
+        if args.fraction is not None and not 0 < args.fraction <= 1:
+            raise CliError(f"--fraction must be in (0, 1], got {args.fraction}")
         if args.name in SWITCH_ANALYSES:
             return _cmd_switch(args, CliError)
         if not args.inputs:
@@ -321,6 +347,10 @@ def make_command(CliError):
             for k, v in summary.items():
                 if k not in ("analysis", "provenance") and not isinstance(v, (list, dict)):
                     print(f"  {k:<24} {v}")
+            for row in summary.get("conditions", []) if args.name == "occlusion" else ():
+                print(f"  {row['condition']:<8} mean return {row['mean_return']:.3f}, decisions changed "
+                      f"{row['changed']}/{row['compared']}, mean |Δreturn| {row['mean_abs_return_change']:.3f}, "
+                      f"mean log π drop {row['mean_logp_drop']:.4f}")
             if out is not None:
                 print(f"  figures and summary.json in {out}")
         return 0
@@ -384,5 +414,7 @@ def add_parsers(sub, CliError) -> None:
     a.add_argument("--follow", type=int, default=None,
                    help="switches, switch: control steps followed after the switch (default 30)")
     a.add_argument("--dest", default=None, help="switches: dest fragment nearest by key | random (default nearest)")
-    a.add_argument("--seed", type=int, default=None, help="switches, switch: seed (default 0)")
+    a.add_argument("--seed", type=int, default=None, help="switches, switch, occlusion: seed (default 0)")
+    a.add_argument("--fraction", type=float, default=None,
+                   help="occlusion: share of each decision frame's pixels occluded (default 0.1)")
     a.set_defaults(func=make_command(CliError))

@@ -1,5 +1,7 @@
 """Saliency: where in the egocentric frame the high level's choice is sensitive (paper §3.2,
-Fig. 7), every map of the analysed episodes on one scale; computed on request."""
+Fig. 7), every map of the analysed episodes on one scale; computed on request. Below, on
+request too, the counterfactual check: the episodes re-run closed loop with the salient
+region of every frame occluded, against a control occlusion (analyses/occlusion.py)."""
 import pandas as pd
 import streamlit as st
 
@@ -48,3 +50,38 @@ if st.button("compute saliency maps", type="primary") or st.session_state.get(f"
         cols[i % 4].image(img, caption=cap, width=192)
 else:
     st.dataframe(pd.DataFrame(rows).drop(columns=["path"]), hide_index=True)
+
+
+@st.cache_data(show_spinner="re-running the episodes with and without occlusion …", max_entries=8, persist="disk")
+def occlusion(paths: tuple, fraction: float, key: tuple):
+    import torch
+    from analyses.occlusion import occlusion_check
+    from analyses.records_io import load_records
+    torch.set_num_threads(1)
+    return occlusion_check(None, load_records(list(paths)), fraction=fraction, seed=0)
+
+
+with st.expander("Counterfactual: occlude the salient region"):
+    st.caption("Each episode re-run from its recorded start (same seed, layout and start state) with the agent "
+               "acting greedily, three times: unoccluded; with the top share of each decision frame's gradient "
+               "saliency (computed on the fly, for the action it would take) blurred in that frame and every "
+               "frame up to the next decision; and with the same pixels shifted elsewhere (the control). The "
+               "claim holds when the salient occlusion changes decisions and return more than the control.")
+    fraction = float(st.number_input("share of the frame occluded", 0.01, 1.0, 0.1, 0.01, key="occlusion_fraction"))
+    asked = (tuple(files), fraction)
+    if st.button("run the occlusion check"):
+        st.session_state["occlusion_shown"] = asked
+    if st.session_state.get("occlusion_shown") == asked:
+        r = occlusion(tuple(files), fraction, stamp(*files))
+        st.dataframe(pd.DataFrame(r["conditions"]), hide_index=True)
+        st.markdown(f"**{r['verdict']}** — decisions changed: {r['direction']['decisions_changed']}; "
+                    f"|Δ return|: {r['direction']['mean_abs_return_change']}; log π drop: "
+                    f"{r['direction']['mean_logp_drop']}")
+        st.dataframe(pd.DataFrame([{"episode": row["seed"], "recorded return": row["recorded_return"],
+                                    **{f"{c} return": row[c]["return"] for c in ("none", "salient", "control")},
+                                    **{f"{c} changed": f"{row[c]['changed']}/{row[c]['compared']}"
+                                       for c in ("salient", "control")}} for row in r["records"]]),
+                     hide_index=True)
+        p = r["provenance"]
+        st.caption(f"{p['episodes']} episodes, {p['pixels_per_decision']} pixels a decision; commit "
+                   f"{p['commit'][:12]}, checkpoint sha256 {p['checkpoint_sha256'][:12]}…, seed {p['seed']}")
