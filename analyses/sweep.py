@@ -128,10 +128,47 @@ def _train_one(spec: dict, run: SweepRun, folder: str) -> dict:
         tr.close()
 
 
+def override(spec: dict, seeds: list[int] | None = None, steps: int | None = None) -> dict:
+    """The spec with a subset of its seeds and/or another step budget (a partial sweep; the
+    index records what was run, and rerunning with the spec's own values continues it)."""
+    spec = dict(spec)
+    if seeds is not None:
+        unknown = sorted(set(seeds) - set(spec["seeds"]))
+        if unknown:
+            raise SweepError(f"seeds {unknown} are not in the spec's seeds {spec['seeds']}")
+        spec["seeds"] = [s for s in spec["seeds"] if s in seeds]
+    if steps is not None:
+        if steps < 1:
+            raise SweepError(f"steps must be a positive integer, got {steps}")
+        spec["steps"] = int(steps)
+    return spec
+
+
+def ship_sweep(root: str | Path, dest: str | Path) -> Path:
+    """Copy a sweep's index and each run's config and metric log (no checkpoints, no replay,
+    no TensorBoard events) to `dest`, the shipped form the Ablations and Compare pages read."""
+    import shutil
+    root, dest = Path(root), Path(dest)
+    index = read_json(root / "index.json", "sweep index")
+    dest.mkdir(parents=True, exist_ok=True)
+    for r in index["runs"]:
+        src = root / r["folder"]
+        if not (src / "metrics.jsonl").is_file():
+            continue
+        (dest / r["folder"]).mkdir(exist_ok=True)
+        for name in ("config.json", "metrics.jsonl"):
+            if (src / name).is_file():
+                shutil.copyfile(src / name, dest / r["folder"] / name)
+    write_json_atomic(dest / "index.json", index)
+    return dest
+
+
 def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | None = None,
-          ray_address: str | None = None, serial: bool = False, progress: bool = True) -> dict:
-    """Run (or continue) a sweep; returns its index."""
-    spec = load_spec(spec_path)
+          ray_address: str | None = None, serial: bool = False, progress: bool = True,
+          seeds: list[int] | None = None, steps: int | None = None) -> dict:
+    """Run (or continue) a sweep (optionally a subset of its seeds or another budget, see
+    `override`); returns its index."""
+    spec = override(load_spec(spec_path), seeds, steps)
     root = Path(out) if out is not None else Path("runs") / "sweeps" / spec["name"]
     root.mkdir(parents=True, exist_ok=True)
     runs = expand(spec)

@@ -114,6 +114,10 @@ def add_parsers(sub, CliError) -> None:
     sw.add_argument("--actors", type=int, default=None, help="runs at once (default: the Ray CPUs)")
     sw.add_argument("--ray-address", default=None)
     sw.add_argument("--serial", action="store_true", help="one run after another in this process")
+    sw.add_argument("--seeds", default=None, help="comma-separated subset of the spec's seeds, e.g. 0")
+    sw.add_argument("--steps", type=int, default=None, help="env steps per run instead of the spec's")
+    sw.add_argument("--ship", default=None, help="afterwards copy index, configs and metric logs here "
+                    "(e.g. hvc_core/data/sweeps/<name>)")
     sw.add_argument("--json", action="store_true")
     sw.set_defaults(func=make_sweep(CliError))
     rp = sub.add_parser("report", help="one self-contained HTML report (and PDF) of run and sweep folders")
@@ -161,12 +165,19 @@ def make_export(CliError):
 
 def make_sweep(CliError):
     def cmd_sweep(args) -> int:
-        from analyses.sweep import SweepError, sweep
+        from analyses.sweep import SweepError, load_spec, ship_sweep, sweep
+        try:
+            seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None
+        except ValueError:
+            raise CliError(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 0,1") from None
         try:
             index = sweep(args.spec, out=args.out, parallel=args.actors, ray_address=args.ray_address,
-                          serial=args.serial, progress=not args.json)
+                          serial=args.serial, progress=not args.json, seeds=seeds, steps=args.steps)
         except SweepError as e:
             raise CliError(str(e)) from None
+        if args.ship:
+            root = Path(args.out) if args.out else Path("runs") / "sweeps" / load_spec(args.spec)["name"]
+            ship_sweep(root, args.ship)
         if args.json:
             print(json.dumps(index, indent=2))
         else:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from analyses.sweep import SweepError, expand, load_spec, run_status, sweep
+from analyses.sweep import SweepError, expand, load_spec, override, run_status, ship_sweep, sweep
 
 SPEC = """name: tiny
 task: go_to_target
@@ -76,3 +76,20 @@ def test_cli_bad_spec_is_one_line(tmp_path):
     p.write_text("name: [unclosed\n")
     r = subprocess.run([sys.executable, "-m", "hvc_core", "sweep", str(p)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not valid YAML" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_partial_sweep_then_shipped_form(tmp_path):
+    spec = tmp_path / "s.yaml"
+    spec.write_text(SPEC.format(steps=400))
+    with pytest.raises(SweepError, match=r"seeds \[7\]"):
+        override(load_spec(spec), seeds=[7])
+    out = tmp_path / "sw"
+    index = sweep(spec, out=out, serial=True, progress=False, seeds=[1], steps=150)
+    assert [r["name"] for r in index["runs"]] == ["len3-seed1", "len10-seed1"]
+    assert index["spec"]["steps"] == 150 and index["spec"]["seeds"] == [1]
+    assert not (out / "len3-seed0").exists()
+    shipped = ship_sweep(out, tmp_path / "shipped")
+    for r in index["runs"]:
+        assert sorted(p.name for p in (shipped / r["folder"]).iterdir()) == ["config.json", "metrics.jsonl"]
+        assert (shipped / r["folder"] / "metrics.jsonl").read_bytes() == (out / r["folder"] / "metrics.jsonl").read_bytes()
+    assert json.loads((shipped / "index.json").read_text())["runs"] == index["runs"]
