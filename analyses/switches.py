@@ -253,3 +253,72 @@ def provenance(path: Path, library: dict, **settings) -> dict:
             "clips": repo_relative(DEFAULT_LIBRARY), "clips_sha256": sha256_of(DEFAULT_LIBRARY),
             "skills": {r["skill"]: sha256_of(resolve_data_path(r["checkpoint"])) for r in library["skills"]},
             **settings}
+
+
+POSE_FRAMES = ("start", "end")
+
+
+def fragment_frame(fragment: dict, which: str, num_frames: int) -> int:
+    """The clip frame (control rate) of a fragment's `start` (its start_frame) or `end`
+    (start_frame + length, clamped to the clip's last frame)."""
+    if which not in POSE_FRAMES:
+        raise ValueError(f"which {which!r}: unknown (valid: {', '.join(POSE_FRAMES)})")
+    k = int(fragment["start_frame"]) + (int(fragment["length"]) if which == "end" else 0)
+    return max(0, min(k, int(num_frames) - 1))
+
+
+def reference_pose_images(library_path: str | Path | None, fragment_id: int, which=POSE_FRAMES, size: int = 160,
+                          ctrl=None) -> list[np.ndarray]:
+    """Third-person RGB images ((size, size, 3) uint8, one per entry of `which`) of the
+    humanoid in the reference pose of a fragment's clip (the clip library's clip at the
+    control rate, placed as `place_reference` places a switch's start state: at the origin,
+    facing the upright heading) at the fragment's start frame and at its end frame
+    (`fragment_frame`). The state is only set (mj_forward), never stepped, so the end image of
+    a fragment equals the start image of the next one in its clip. `ctrl`: a ready controller
+    of the same library to reuse (else one is built and closed)."""
+    from hvc_core.sim.render import tracking_camera
+    from hvc_core.skills.fragments import load_fragments
+    which = (which,) if isinstance(which, str) else tuple(which)
+    for w in which:
+        if w not in POSE_FRAMES:
+            raise ValueError(f"which {w!r}: unknown (valid: {', '.join(POSE_FRAMES)})")
+    path = resolve_library(library_path)
+    lib = load_fragments(path)
+    f = lib["fragments"][check_fragment_id(lib, path, fragment_id)]
+    own = ctrl is None
+    ctrl = switch_env(path) if own else ctrl
+    cam = None
+    try:
+        env = ctrl.env
+        env.reset(0)  # the same arena every time (its target is in view)
+        clip = ctrl.skills[f["skill"]].clip
+        cam = tracking_camera(env.model, size, size)
+        cam.camera.trackbodyid = env.sim.root_body
+        out = []
+        for w in which:
+            place_reference(ctrl, {**f, "start_frame": fragment_frame(f, w, clip.num_frames)})
+            out.append(cam.render(env.data).copy())
+        return out
+    finally:
+        if cam is not None:
+            cam.close()
+        if own:
+            ctrl.env.close()
+
+
+def selected_transition(event, param: str = "transition") -> tuple[int, int] | None:
+    """(source, dest) fragment ids of the cell picked in a transition heatmap: `event` is
+    what `st.altair_chart(..., on_select="rerun")` returns, whose `selection[param]` of a
+    point selection over the fields `source` and `dest` is a list of the picked data points
+    ({"source": 3, "dest": 7}); None when nothing (or a point without both ids) is picked.
+    With several points (shift-click), the last."""
+    try:
+        points = (event or {}).get("selection", {}).get(param) or []
+    except AttributeError:
+        return None
+    for p in reversed(list(points)):
+        try:
+            return int(p["source"]), int(p["dest"])
+        except (KeyError, TypeError, ValueError):
+            continue
+    return None

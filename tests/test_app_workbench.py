@@ -1,6 +1,7 @@
 """The workbench pages (Episodes, Saliency, Transitions, Query keys, Ablations, Compare, 3-D)
 in Streamlit's AppTest over a runs folder holding tiny recorded agents and a sweep: each
-opens without an exception and shows its chart, image or video; heavy work only on request."""
+opens without an exception and shows its chart, image or video; heavy work only on request.
+Transitions: the chosen switch's reference poses, chosen by a clicked cell or by hand."""
 from __future__ import annotations
 
 import os
@@ -67,12 +68,35 @@ def test_saliency_page_computes_on_request(runs_dir):
 def test_transitions_query_keys_ablations_compare_pages(runs_dir):
     at = _app(runs_dir, "transitions")
     assert _charts(at) >= 1 and len(at.dataframe) == 1
+    _shows_reference_poses(at)
     at = _app(runs_dir, "query_keys")
     assert _charts(at) >= 1 and at.metric[0].value.endswith("/61")
     at = _app(runs_dir, "ablations")
     assert _charts(at) >= 1
     at = _app(runs_dir, "compare")
     assert _charts(at) >= 1 and set(at.dataframe[0].value["group"]) == {"fragments", "steerable"}
+
+
+def _shows_reference_poses(at):
+    """The Transitions page's chosen switch (its number inputs): the source's end pose
+    beside the dest's start pose, with their captions."""
+    run = at.selectbox[0].value
+    source, dest = at.number_input(key=f"switch_source_{run}").value, at.number_input(key=f"switch_dest_{run}").value
+    captions = [c for img in at.get("image") for c in img.captions]
+    assert len(captions) == 2, captions
+    assert captions[0].startswith(f"source {source} end pose: clip "), captions
+    assert captions[1].startswith(f"dest {dest} start pose: clip "), captions
+    return source, dest
+
+
+def test_transitions_page_picks_fragments_by_hand(runs_dir):
+    """The number inputs still choose the pair by hand: the poses follow them."""
+    at = _app(runs_dir, "transitions")
+    run = at.selectbox[0].value
+    at.number_input(key=f"switch_source_{run}").set_value(4).run()
+    at.number_input(key=f"switch_dest_{run}").set_value(5).run()
+    assert not at.exception, at.exception
+    assert _shows_reference_poses(at) == (4, 5)
 
 
 def test_3d_page_renders_on_request(runs_dir):
@@ -94,3 +118,26 @@ def test_pages_with_empty_runs_folder_show_what_ships_or_what_to_do(tmp_path):
         assert len(at.info) >= 1 or shows >= 1, page
         if page in ("episodes", "saliency", "transitions", "view3d"):
             assert shows >= 1 and at.selectbox[0].options[0].startswith("shipped/"), page
+
+
+def test_transitions_page_follows_a_clicked_cell(runs_dir, monkeypatch):
+    """A click on a heatmap cell (AppTest cannot click a chart: the page's reading of the
+    chart event, `selected_transition`, stands in) sets both number inputs and the poses;
+    the inputs then still change by hand, until another cell is clicked."""
+    from analyses import switches
+    picked = {"pair": None}
+    monkeypatch.setattr(switches, "selected_transition", lambda event, param="transition": picked["pair"])
+    at = _app(runs_dir, "transitions")
+    run = at.selectbox[0].value
+    _shows_reference_poses(at)  # the default pair
+    picked["pair"] = (7, 8)
+    at.run()
+    assert not at.exception and _shows_reference_poses(at) == (7, 8)
+    at.number_input(key=f"switch_source_{run}").set_value(2).run()  # by hand, the same cell still picked
+    assert not at.exception and _shows_reference_poses(at) == (2, 8)
+    picked["pair"] = None  # cleared (double click), then the same cell again
+    at.run()
+    assert _shows_reference_poses(at) == (2, 8)
+    picked["pair"] = (7, 8)
+    at.run()
+    assert _shows_reference_poses(at) == (7, 8)

@@ -128,3 +128,44 @@ def test_cli_switch_json_and_out_of_range_error(capsys, tmp_path):
     out = json.loads(capsys.readouterr().out)
     assert (out["steps"], out["fell"], out["source"], out["dest"]) == (6, False, src, src + 1)
     assert out["provenance"]["fragments"] == "hvc_core/data/fragments.json"
+
+
+def test_reference_pose_images_join_consecutive_fragments(ctrl):
+    """A fragment's end pose is the next fragment's start pose (same reference frame, the
+    state only set, never stepped): identical pixels; the images have the requested size."""
+    src = _first("run", 2)
+    nxt = W.next_fragment(LIB, src)
+    assert FRAGS[nxt]["start_frame"] == FRAGS[src]["start_frame"] + FRAGS[src]["length"]
+    start, end = W.reference_pose_images(DEFAULT_FRAGMENTS, src, size=96, ctrl=ctrl)
+    (nxt_start,) = W.reference_pose_images(DEFAULT_FRAGMENTS, nxt, which=("start",), size=96)  # its own controller
+    for img in (start, end, nxt_start):
+        assert img.shape == (96, 96, 3) and img.dtype == np.uint8 and img.std() > 5  # not blank
+    np.testing.assert_array_equal(end, nxt_start)
+    assert np.abs(start.astype(int) - end).mean() > 0.5  # the run clip moves over a fragment
+    (big,) = W.reference_pose_images(DEFAULT_FRAGMENTS, src, which="end", ctrl=ctrl)
+    assert big.shape == (160, 160, 3)
+    # the end frame is clamped to the clip's last frame
+    last = max((p for p, f in enumerate(FRAGS) if f["skill"] == "run"), key=lambda p: FRAGS[p]["index"])
+    n = ctrl.skills["run"].clip.num_frames
+    assert W.fragment_frame(FRAGS[last], "end", n) == min(FRAGS[last]["start_frame"] + FRAGS[last]["length"], n - 1)
+    assert W.fragment_frame({"start_frame": n - 2, "length": 5}, "end", n) == n - 1
+    with pytest.raises(ValueError, match="which 'middle'"):
+        W.reference_pose_images(DEFAULT_FRAGMENTS, src, which=("middle",), ctrl=ctrl)
+    with pytest.raises(ValueError, match="0–60"):
+        W.reference_pose_images(DEFAULT_FRAGMENTS, 999, ctrl=ctrl)
+
+
+def test_selected_transition_reads_a_point_selection():
+    """What st.altair_chart(on_select="rerun") returns for a click on a heatmap cell (a point
+    selection over the fields source and dest) gives (source, dest); nothing picked: None."""
+    from streamlit.elements.vega_charts import VegaLiteStateSerde
+    serde = VegaLiteStateSerde(["transition"])
+    clicked = serde.deserialize('{"selection": {"transition": [{"source": 12, "dest": 40}]}}')
+    assert W.selected_transition(clicked) == (12, 40)
+    assert W.selected_transition({"selection": {"transition": [{"source": 1, "dest": 2},
+                                                                {"source": 3.0, "dest": 4}]}}) == (3, 4)
+    assert W.selected_transition(serde.deserialize(None)) is None  # no click yet: {"transition": {}}
+    assert W.selected_transition({"selection": {"transition": []}}) is None
+    assert W.selected_transition({"selection": {"other": [{"source": 1, "dest": 2}]}}) is None
+    assert W.selected_transition({"selection": {"transition": [{"from": "a", "to": "b"}]}}) is None
+    assert W.selected_transition(None) is None
