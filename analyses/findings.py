@@ -39,6 +39,7 @@ def approaches(folder: Path) -> dict:
     holds = f["iqm"] >= s["iqm"] >= st["iqm"]
     sure = f["ci95_low"] > s["ci95_high"] and s["ci95_low"] > st["ci95_high"]
     return {"status": "holds" if holds else "does not hold", "separated_by_cis": bool(sure),
+            "seeds": {c: len(sweep_groups(folder)[c]) for c in need},
             "iqm": {c: [float(t.loc[c, "iqm"]), float(t.loc[c, "ci95_low"]), float(t.loc[c, "ci95_high"])]
                     for c in need}}
 
@@ -57,6 +58,7 @@ def fragment_length(folder: Path) -> dict:
     end_holds = t.loc[ks[0], "iqm"] >= t.loc[ks[-1], "iqm"]
     early_holds = early[ks[-1]] >= early[ks[0]]
     return {"status": "holds" if end_holds and early_holds else "does not hold",
+            "seeds": {k: len(g[k]) for k in ks},  # one seed: no spread behind the IQMs
             "final_iqm": {k: float(t.loc[k, "iqm"]) for k in ks}, "early_mean": {k: early[k] for k in ks},
             "shorter_better_at_end": bool(end_holds), "longer_rises_earlier": bool(early_holds)}
 

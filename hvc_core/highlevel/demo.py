@@ -1,7 +1,8 @@
 """The high-level half of `hvc demo`: every shipped agent (hvc_core/data/agents) evaluated
 on recorded episodes into `<out>/<agent>/` (its config and shipped metrics beside them, so
-the folder reads as a run), then one report over them all (`<out>/report.html`, and the PDF
-when Debian's Chromium is there)."""
+the folder reads as a run), then one report over them and the shipped sweeps
+(hvc_core/data/sweeps: the ablation and approaches curves), `<out>/report.html`, and the
+PDF when Debian's Chromium is there."""
 from __future__ import annotations
 
 import shutil
@@ -35,6 +36,8 @@ def demo_high_level(out: str | Path, episodes: int = 3) -> dict | None:
         res = evaluate(path, episodes=episodes, record=True, out_dir=run)
         print({k: v for k, v in res.items() if k not in ("checkpoint", "records")})
         folders.append(run)
-    print("\n== report (hvc report) ==")
+    shipped_sweeps = AGENTS_DIR.parent / "sweeps"
+    sweeps = sorted(p for p in shipped_sweeps.iterdir() if (p / "index.json").is_file()) if shipped_sweeps.is_dir() else []
+    print(f"\n== report (hvc report): {len(folders)} agents, {len(sweeps)} shipped sweeps ==")
     pdf = out / "report.pdf" if CHROMIUM.exists() else None
-    return build_report(folders, out / "report.html", pdf=pdf, title="hvc demo")
+    return build_report(folders + sweeps, out / "report.html", pdf=pdf, title="hvc demo")
