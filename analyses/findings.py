@@ -31,7 +31,8 @@ def _sweep_kind(folder: Path) -> str:
 
 def approaches(folder: Path) -> dict:
     from analyses.comparison import final_scores, iqm_table, sweep_groups
-    t = iqm_table(final_scores(sweep_groups(folder))).set_index("group")
+    scores = final_scores(sweep_groups(folder))
+    t = iqm_table(scores).set_index("group")
     need = [c for c in ("fragments", "switching", "steerable") if c in t.index]
     if len(need) < 3:
         return {"status": "not measured", "why": f"the sweep has {need}, not all of fragments, switching, steerable"}
@@ -39,7 +40,7 @@ def approaches(folder: Path) -> dict:
     holds = f["iqm"] >= s["iqm"] >= st["iqm"]
     sure = f["ci95_low"] > s["ci95_high"] and s["ci95_low"] > st["ci95_high"]
     return {"status": "holds" if holds else "does not hold", "separated_by_cis": bool(sure),
-            "seeds": {c: len(sweep_groups(folder)[c]) for c in need},
+            "seeds": {c: len(scores[c]) for c in need},
             "iqm": {c: [float(t.loc[c, "iqm"]), float(t.loc[c, "ci95_low"]), float(t.loc[c, "ci95_high"])]
                     for c in need}}
 
@@ -47,7 +48,8 @@ def approaches(folder: Path) -> dict:
 def fragment_length(folder: Path) -> dict:
     from analyses.comparison import curves, final_scores, iqm_table, sweep_groups
     g = sweep_groups(folder)
-    t = iqm_table(final_scores(g)).set_index("group")
+    scores = final_scores(g)  # runs with a metric log only (pending runs have none)
+    t = iqm_table(scores).set_index("group")
     c = curves(g, "episode_return", "learner_steps")
     if c.empty or len(t) < 2:
         return {"status": "not measured", "why": "the sweep's runs have no curves yet"}
@@ -58,7 +60,7 @@ def fragment_length(folder: Path) -> dict:
     end_holds = t.loc[ks[0], "iqm"] >= t.loc[ks[-1], "iqm"]
     early_holds = early[ks[-1]] >= early[ks[0]]
     return {"status": "holds" if end_holds and early_holds else "does not hold",
-            "seeds": {k: len(g[k]) for k in ks},  # one seed: no spread behind the IQMs
+            "seeds": {k: len(scores[k]) for k in ks},  # one seed: no spread behind the IQMs
             "final_iqm": {k: float(t.loc[k, "iqm"]) for k in ks}, "early_mean": {k: early[k] for k in ks},
             "shorter_better_at_end": bool(end_holds), "longer_rises_earlier": bool(early_holds)}
 

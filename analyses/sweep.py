@@ -166,20 +166,21 @@ def ship_sweep(root: str | Path, dest: str | Path) -> Path:
 def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | None = None,
           ray_address: str | None = None, serial: bool = False, progress: bool = True,
           seeds: list[int] | None = None, steps: int | None = None) -> dict:
-    """Run (or continue) a sweep (optionally a subset of its seeds or another budget, see
-    `override`); returns its index."""
-    spec = override(load_spec(spec_path), seeds, steps)
+    """Run (or continue) a sweep (optionally only some of its seeds, or another budget, see
+    `override`); returns its index, which lists every seed's runs with their status."""
+    spec = override(load_spec(spec_path), None, steps)  # the index lists every seed's runs
+    chosen = set(override(spec, seeds)["seeds"])
     root = Path(out) if out is not None else Path("runs") / "sweeps" / spec["name"]
     root.mkdir(parents=True, exist_ok=True)
     runs = expand(spec)
     index_path = root / "index.json"
-    index = {"name": spec["name"], "spec": spec, "runs": []}
+    index = {"name": spec["name"], "spec": spec, "seeds_run": sorted(chosen), "runs": []}
     for r in runs:
         folder = root / r.name
         index["runs"].append({"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
                               "params": r.params, "status": run_status(folder, spec["steps"])})
     write_json_atomic(index_path, index)
-    todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished"]
+    todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished" and r.seed in chosen]
 
     def mark(i, status, result=None):
         index["runs"][i]["status"] = status

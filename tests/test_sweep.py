@@ -85,11 +85,15 @@ def test_partial_sweep_then_shipped_form(tmp_path):
         override(load_spec(spec), seeds=[7])
     out = tmp_path / "sw"
     index = sweep(spec, out=out, serial=True, progress=False, seeds=[1], steps=150)
-    assert [r["name"] for r in index["runs"]] == ["len3-seed1", "len10-seed1"]
-    assert index["spec"]["steps"] == 150 and index["spec"]["seeds"] == [1]
+    status = {r["name"]: r["status"] for r in index["runs"]}  # every seed listed, only seed 1 run
+    assert status == {"len3-seed0": "pending", "len3-seed1": "finished", "len10-seed0": "pending",
+                      "len10-seed1": "finished"}
+    assert index["spec"]["steps"] == 150 and index["seeds_run"] == [1]
     assert not (out / "len3-seed0").exists()
+    again = sweep(spec, out=out, serial=True, progress=False, seeds=[0], steps=150)  # seed 1 stays listed
+    assert all(r["status"] == "finished" for r in again["runs"])
     shipped = ship_sweep(out, tmp_path / "shipped")
-    for r in index["runs"]:
+    for r in again["runs"]:
         assert sorted(p.name for p in (shipped / r["folder"]).iterdir()) == ["config.json", "metrics.jsonl"]
         assert (shipped / r["folder"] / "metrics.jsonl").read_bytes() == (out / r["folder"] / "metrics.jsonl").read_bytes()
-    assert json.loads((shipped / "index.json").read_text())["runs"] == index["runs"]
+    assert json.loads((shipped / "index.json").read_text())["runs"] == again["runs"]
