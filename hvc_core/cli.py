@@ -98,16 +98,22 @@ def cmd_mocap_import(args) -> int:
     return 0
 
 
-def cmd_mocap_mirror(args) -> int:
-    """Add the left–right mirror `<id>_mirror` of clips already in a library."""
-    from hvc_core.mocap.clip_library import LibraryError, load_library, save_library
-    from hvc_core.mocap.mirror import ClipMirror, mirror_id
-    if not Path(args.clip_library).exists():
-        raise CliError(f"{args.clip_library}: library file not found")
+def _open_clip_library(path: str):
+    """An existing clip library, or the one-line CLI error naming the file."""
+    from hvc_core.mocap.clip_library import LibraryError, load_library
+    if not Path(path).exists():
+        raise CliError(f"{path}: library file not found")
     try:
-        library = load_library(args.clip_library)
+        return load_library(path)
     except LibraryError as e:
         raise CliError(str(e)) from None
+
+
+def cmd_mocap_mirror(args) -> int:
+    """Add the left–right mirror `<id>_mirror` of clips already in a library."""
+    from hvc_core.mocap.clip_library import save_library
+    from hvc_core.mocap.mirror import ClipMirror, mirror_id
+    library = _open_clip_library(args.clip_library)
     missing = [c for c in args.clips if c not in library]
     if missing:
         raise CliError(f"{args.clip_library}: no clip {missing[0]!r} (have: {', '.join(sorted(library))})")
@@ -161,13 +167,7 @@ def cmd_mocap_mapping(args) -> int:
 
 
 def cmd_mocap_list(args) -> int:
-    from hvc_core.mocap.clip_library import LibraryError, load_library
-    if not Path(args.clip_library).exists():
-        raise CliError(f"{args.clip_library}: library file not found")
-    try:
-        lib = load_library(args.clip_library)
-    except LibraryError as e:
-        raise CliError(str(e)) from None
+    lib = _open_clip_library(args.clip_library)
     rows = [lib[k].summary() for k in sorted(lib)]
     if args.json:
         print(json.dumps(rows, indent=2))

@@ -48,3 +48,13 @@ def read_json(path: str | Path, what: str) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+
+
+def portable_path(path: str | Path) -> str:
+    """A path relative to the working directory when it lies below it, else absolute (what
+    shipped files record, so that they read the same on another checkout)."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hvc_core.io import read_json, write_json_atomic
+from hvc_core.io import portable_path, read_json, write_json_atomic
 from hvc_core.runs.checkpoint import resolve_checkpoint
 from hvc_core.skills.tracker import load_policy, make_env
 
@@ -43,15 +43,6 @@ class Fragment:
     rollout_reward: float = 0.0  # mean tracking reward over the measuring roll-out
 
 
-def _portable(path: Path) -> str:
-    """A checkpoint path relative to the working directory when it lies below it."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
-
-
 def build_fragments(skills: list[str | Path], length: int = 3, duplicate: int = 1) -> dict:
     """Cut every single-clip skill into fragments; returns the library as a plain dict."""
     if length < 1 or duplicate < 1:
@@ -68,7 +59,7 @@ def build_fragments(skills: list[str | Path], length: int = 3, duplicate: int = 
         name = Path(target).stem if Path(target).is_file() else Path(target).name
         n_steps = env.clip.num_frames if env.clip.cyclic else env.clip.num_frames - 1
         count = n_steps // length
-        skill_rows.append({"skill": name, "clip": cfg["clip"], "checkpoint": _portable(ckpt), "fragments": count})
+        skill_rows.append({"skill": name, "clip": cfg["clip"], "checkpoint": portable_path(ckpt), "fragments": count})
         for j in range(count):
             obs = env.reset(start_frame=j * length)
             start_key = pose_key(env)

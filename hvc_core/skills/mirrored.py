@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hvc_core.io import atomic_path
+from hvc_core.io import atomic_path, portable_path
 from hvc_core.mocap.mirror import MirrorMaps, mirror_id
 from hvc_core.runs.checkpoint import FORMAT, CheckpointError, load_checkpoint, resolve_checkpoint
 from hvc_core.skills.networks import GaussianPolicy, QNetwork
@@ -92,15 +92,6 @@ def mirrored_q(q: QNetwork, maps: MirrorMaps) -> QNetwork:
     return out
 
 
-def _portable(path: Path) -> str:
-    """A path relative to the working directory when it lies below it, else absolute."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
-
-
 def save_mirrored_skill(source: str | Path, out: str | Path, library: str | Path,
                         maps: MirrorMaps | None = None) -> Path:
     """Write the mirror of a single-clip skill (checkpoint or run folder) as a policy
@@ -131,7 +122,7 @@ def save_mirrored_skill(source: str | Path, out: str | Path, library: str | Path
         q = QNetwork(obs_size, act_size, config_from_dict(cfg).learner.hidden)
         q.load_state_dict(data["learner"]["q"])
         learner["q"] = mirrored_q(q, maps).state_dict()
-    new_cfg = config_to_dict(config_from_dict({**cfg, "clip": clip_id, "library": _portable(Path(library))}))
+    new_cfg = config_to_dict(config_from_dict({**cfg, "clip": clip_id, "library": portable_path(Path(library))}))
     payload = {"format": FORMAT, "config_json": json.dumps(new_cfg, sort_keys=True), "obs_size": obs_size,
                "action_size": act_size, "learner_steps": data.get("learner_steps", 0),
                "counters": data["counters"], "learner": learner, "mirror_of": str(source)}
