@@ -92,11 +92,16 @@ def test_each_new_layout_is_the_model_dm_control_compiles(name):
     """However hvc brings a new layout in (go-to-target's target and the heterogeneous room
     written into the model, walls and gaps by editing the compiled spec, forage compiled
     afresh), the model equals, in every array, what `mjcf.Physics` compiles dm_control's
-    MJCF of that layout to; and the camera sees what a camera on that model sees."""
+    MJCF of that layout to (the image textures aside where the task keeps them smaller);
+    and the camera sees what a camera on that model sees. forage runs its dm_control path
+    here: tests/test_maze_layout.py checks its fast path against this one."""
     import mujoco
     from dm_control import mjcf
     from hvc_core.sim.render import egocentric_camera
-    env = TaskEnv(make_task(name), seed=0)
+    from hvc_core.tasks.base import compile_mjcf
+    task = make_task(name)
+    task.fast_layout = False
+    env = TaskEnv(task, seed=0)
     env.reset(seed=0)
     first = env.model.body_pos.copy(), env.model.geom_pos.copy(), env.model.site_pos.copy()
     obs = env.reset(seed=5)
@@ -104,8 +109,13 @@ def test_each_new_layout_is_the_model_dm_control_compiles(name):
     assert any(a.shape != b.shape or np.abs(a - b).max() > 0.1 for a, b in zip(first, now))  # a new layout
     fresh = mjcf.Physics.from_mjcf_model(env.definition.root_entity.mjcf_model).model.ptr
     a, b = _arrays(env.model), _arrays(fresh)
-    differ = [k for k in a if k in b and (a[k].shape != b[k].shape or not np.allclose(a[k], b[k]))]
+    textures = ("tex_data", "tex_width", "tex_height", "tex_adr") if task.texture_size else ()
+    differ = [k for k in a if k in b and k not in textures and (a[k].shape != b[k].shape or not np.allclose(a[k], b[k]))]
     assert differ == []
+    if task.texture_size:
+        assert env.model.tex_width.max() <= task.texture_size < fresh.tex_width.max()
+        fresh = compile_mjcf(env.definition.root_entity.mjcf_model, task.texture_size)
+        assert [k for k in textures if not np.array_equal(getattr(env.model, k), getattr(fresh, k))] == []
     if env.vision:
         data = mujoco.MjData(fresh)
         data.qpos[:], data.qvel[:] = env.data.qpos, env.data.qvel

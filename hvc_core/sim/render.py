@@ -20,8 +20,9 @@ WALKER_INVISIBLE_GROUP = 1  # dm_control's CMU humanoid puts head geoms the came
 
 # The agent camera's GL context is built with no multisampling and coarser tessellation of
 # the built-in capsules/spheres: at 64×64 the frames look the same (see the README), and on
-# llvmpipe MSAA and fine meshes cost ~4× the frame time.
-FAST_QUALITY = {"offsamples": 0, "numslices": 12, "numstacks": 8}
+# llvmpipe MSAA and fine meshes cost ~4× the frame time. Its shadows are off, so its shadow
+# map is never drawn: a small one saves 0.05 s of every new context (4096² by default).
+FAST_QUALITY = {"offsamples": 0, "numslices": 12, "numstacks": 8, "shadowsize": 128}
 
 
 @contextlib.contextmanager

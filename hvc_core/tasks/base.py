@@ -42,6 +42,10 @@ class Task:
     recompile_each_episode = True  # the layout changes the model (walls, platforms, mazes)
     substeps_matter = False  # a prop reacts after every physics step (target spheres)
     measure_name = ""
+    texture_size: int | None = None  # image textures downsampled to at most this many texels a side
+
+    def mjcf_compiled(self) -> None:
+        """The model was just compiled from the definition's MJCF (not from an edited spec)."""
 
     def definition(self, walker):
         """The dm_control composer task of basic_cmu_2019 for this walker."""
@@ -65,8 +69,13 @@ class Task:
         self.body = body
         self._pair_mask = None
         self.ground_geom_mask = np.zeros(model.ngeom, bool)
-        for g in definition.root_entity.ground_geoms if hasattr(definition.root_entity, "ground_geoms") else ():
-            self.ground_geom_mask[_geom_id(model, g)] = True
+        for name in self.ground_geom_names(definition):
+            self.ground_geom_mask[_geom_id(model, name)] = True
+
+    def ground_geom_names(self, definition) -> list[str]:
+        """The arena's ground geoms (a walker geom other than the feet must not touch them)."""
+        root = definition.root_entity
+        return [g.full_identifier for g in root.ground_geoms] if hasattr(root, "ground_geoms") else []
 
     def spawn(self, definition, rs: np.random.RandomState, data: mujoco.MjData) -> tuple[np.ndarray, float | None]:
         """Where the body starts this episode: position (x, y, z offset) and yaw (or None)."""
@@ -105,24 +114,52 @@ class Task:
         raise NotImplementedError
 
 
-def _geom_id(model: mujoco.MjModel, element) -> int:
-    name = element.full_identifier
+def _geom_id(model: mujoco.MjModel, name: str) -> int:
     i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
     if i < 0:
         raise KeyError(f"compiled model has no geom {name!r}")
     return i
 
 
-def compile_mjcf(root) -> mujoco.MjModel:
+def compile_mjcf(root, texture_size: int | None = None) -> mujoco.MjModel:
     """Compile a dm_control MJCF root with the SPEC's physics time step (as
     `mjcf.Physics.from_mjcf_model` does, tested equal)."""
-    return mjcf_spec(root).compile()
+    return mjcf_spec(root, texture_size).compile()
 
 
-def mjcf_spec(root) -> mujoco.MjSpec:
-    """The MuJoCo spec of a dm_control MJCF root (its XML and assets)."""
+def mjcf_spec(root, texture_size: int | None = None) -> mujoco.MjSpec:
+    """The MuJoCo spec of a dm_control MJCF root (its XML and assets), its PNG textures
+    downsampled to at most `texture_size` texels a side when given."""
     root.option.timestep = PHYSICS_TIMESTEP
-    return mujoco.MjSpec.from_string(root.to_xml_string(), assets=root.get_assets())
+    assets = root.get_assets()
+    if texture_size:
+        assets = {k: _downsampled_png(k, v, texture_size) if k.endswith(".png") else v for k, v in assets.items()}
+    return mujoco.MjSpec.from_string(root.to_xml_string(), assets=assets)
+
+
+_DOWNSAMPLED: dict = {}
+
+
+def _downsampled_png(name: str, data: bytes, size: int) -> bytes:
+    """A PNG shrunk by the integer factor that brings its width to at most `size` (box
+    filter, i.e. what the coarser mipmap levels hold). The 64×64 agent camera never sees
+    more than a few hundred texels of a 1024² wall texture; the full ones make every new
+    GL context upload 64 MB (0.25 s a reset in forage). Cached by asset name (dm_control
+    names assets by content hash)."""
+    key = (name, size)
+    if key not in _DOWNSAMPLED:
+        import io
+
+        from PIL import Image
+        image = Image.open(io.BytesIO(data))
+        factor = max(1, image.width // size)
+        if factor > 1:
+            image = image.resize((image.width // factor, image.height // factor), Image.BOX)
+            buf = io.BytesIO()
+            image.save(buf, "PNG")
+            data = buf.getvalue()
+        _DOWNSAMPLED[key] = data
+    return _DOWNSAMPLED[key]
 
 
 class TaskEnv:
@@ -153,8 +190,10 @@ class TaskEnv:
         """Compile this episode's layout: from dm_control's MJCF, or (`edited`) from the spec
         the task has just brought up to date (no XML round trip: ~3 ms instead of ~50)."""
         if not edited:
-            self.spec = mjcf_spec(self.definition.root_entity.mjcf_model)
+            self.spec = mjcf_spec(self.definition.root_entity.mjcf_model, self.task.texture_size)
         self.model = self.spec.compile()
+        if not edited:
+            self.task.mjcf_compiled()
         self.sim = self.body.bind(self.model)
         self.task.bind(self.definition, self.model, self.sim)
         if self.vision or self.depth:

@@ -12,6 +12,11 @@ staying alive, 25 s, no spawn rotation.
 
 A sphere is touched when MuJoCo reports a contact with it (its margin −2r and gap 2r make
 that a deep overlap), checked after every physics step as dm_control's `after_substep`.
+
+From the second episode on, forage lays out its maze without dm_control's MJCF: the same
+random draws written into the compiled spec (`maze_layout`, tested equal to compiling
+dm_control's MJCF). Both mazes keep their image textures at 256 texels a side (the agent
+camera sees 64×64; docs/tasks.md).
 """
 from __future__ import annotations
 
@@ -50,6 +55,8 @@ class MazeTask(Task):
     substeps_matter = True
     measure_name = "balls_collected"
     randomize_spawn_rotation = True
+    texture_size = 256
+    fast_layout = False  # lay out later episodes straight into the spec (maze_layout)
 
     def regenerate(self, definition, rs):
         """A new maze whose layout, textures and targets all follow the episode's random
@@ -61,18 +68,48 @@ class MazeTask(Task):
             arena._maze = labmaze.RandomMaze(random_seed=int(rs.randint(2 ** 31)), **maze._random_seed_for_hvc)
             arena._maze._random_seed_for_hvc = maze._random_seed_for_hvc
         with _numpy_global_seed(int(rs.randint(2 ** 31))):
-            definition.initialize_episode_mjcf(rs)
+            if self.fast_layout and getattr(self, "_spec_ready", False):
+                from hvc_core.tasks.maze_layout import draw_layout
+                self._layout = draw_layout(definition, rs)
+            else:
+                self._layout = None
+                definition.initialize_episode_mjcf(rs)
+
+    def mjcf_compiled(self):
+        self._layout = None
+        self._spec_ready = True
+
+    def edit_spec(self, definition, spec) -> bool:
+        if getattr(self, "_layout", None) is None:
+            return False
+        from hvc_core.tasks.maze_layout import apply_layout
+        apply_layout(spec, self._layout)
+        return True
+
+    def ground_geom_names(self, definition) -> list[str]:
+        """The maze's ground is one plane under the floor tiles, the same every episode."""
+        if getattr(self, "_ground_names", None) is None:
+            self._ground_names = super().ground_geom_names(definition)
+        return self._ground_names
+
+    def _target_names(self, definition) -> list[tuple[str, str, int]]:
+        """(geom, material, kind) of this episode's target spheres."""
+        if getattr(self, "_layout", None) is not None:
+            return [(p + "geom", p + "target_sphere", int(p.split("_")[1])) for p, *_ in self._layout.targets]
+        return [(t.geom.full_identifier, t.material.full_identifier, kind)
+                for kind, group in enumerate(definition._active_targets) for t in group]
 
     def bind(self, definition, model, body):
         super().bind(definition, model, body)
-        self.targets = []  # (geom id, material id, reward)
+        self.targets = []  # (geom id, material id, reward, kind)
         rewards = definition._target_type_rewards
-        for kind, group in enumerate(definition._active_targets):
-            for t in group:
-                g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, t.geom.full_identifier)
-                m = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, t.material.full_identifier)
-                self.targets.append((g, m, float(rewards[kind]), kind))
+        for geom, material, kind in self._target_names(definition):
+            g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+            m = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, material)
+            self.targets.append((g, m, float(rewards[kind]), kind))
         self.target_geoms = np.array([t[0] for t in self.targets])
+        self.target_of_geom = np.full(model.ngeom, -1)  # geom id → target index, or −1
+        self.target_of_geom[self.target_geoms] = np.arange(len(self.targets))
         self.target_rewards = np.array([t[2] for t in self.targets])
         self.target_kinds = np.array([t[3] for t in self.targets])
         self.model = model
@@ -115,9 +152,12 @@ class MazeTask(Task):
         n = data.ncon
         if n == 0 or self.activated.all():
             return
-        g = data.contact.geom[:n]
-        hit = np.isin(self.target_geoms, g)
-        new = hit & ~self.activated
+        touched = self.target_of_geom[data.contact.geom[:n]]
+        if touched.max() < 0:  # the common case, checked after every physics step
+            return
+        new = np.zeros(len(self.targets), bool)
+        new[touched[touched >= 0]] = True
+        new &= ~self.activated
         if new.any():
             self.activated |= new
             for i in np.flatnonzero(new):
@@ -146,6 +186,7 @@ def _lift_walker(body, data, dz: float):
 class Forage(MazeTask):
     name = "forage"
     time_limit = 30.0
+    fast_layout = True
 
     def definition(self, walker):
         import labmaze
