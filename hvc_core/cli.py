@@ -464,6 +464,26 @@ def cmd_zoo_export(args) -> int:
     return 0
 
 
+def cmd_zoo_mirror(args) -> int:
+    """Write the left–right mirror of a single-clip skill into the zoo (no training)."""
+    from hvc_core.mocap.clip_library import DEFAULT_LIBRARY
+    from hvc_core.runs.checkpoint import CheckpointError
+    from hvc_core.skills.mirrored import save_mirrored_skill
+    from hvc_core.skills.zoo import ZOO_DIR
+    if not (args.name or args.out):
+        raise CliError("give --name (a zoo skill) or --out (a checkpoint path)")
+    out = Path(args.out) if args.out else ZOO_DIR / f"{args.name}.pt"
+    if out.exists() and not args.overwrite:
+        raise CliError(f"{out}: already exists (use --overwrite to replace it)")
+    library = Path(args.clip_library) if args.clip_library else DEFAULT_LIBRARY
+    try:
+        path = save_mirrored_skill(args.skill, out, library)
+    except (CheckpointError, KeyError, ValueError, FileNotFoundError) as e:
+        raise CliError(str(e).strip("'\"")) from None
+    print(f"{args.skill} mirrored -> {path} ({path.stat().st_size // 1024} KiB)")
+    return 0
+
+
 def cmd_zoo_report(args) -> int:
     from analyses.zoo import markdown_table
     print(markdown_table(args.runs))
@@ -721,6 +741,16 @@ def build_parser() -> argparse.ArgumentParser:
     zex.add_argument("run", help="run folder or checkpoint")
     zex.add_argument("--name", required=True, help="skill name in the zoo, e.g. run")
     zex.set_defaults(func=cmd_zoo_export)
+    zmi = zsub.add_parser("mirror", help="add the left-right mirror of a single-clip skill to the zoo (no training)",
+                          description="Wrap a single-clip skill with the mirror maps of its observation and action; "
+                                      "the result tracks the clip's <id>_mirror, which the library must hold "
+                                      "(hvc mocap mirror <id> --library L).")
+    zmi.add_argument("skill", help="skill checkpoint or run folder, e.g. hvc_core/data/skills/jump_13_11.pt")
+    zmi.add_argument("--name", help="name of the mirror in the zoo, e.g. jump_13_11_mirror")
+    zmi.add_argument("--library", dest="clip_library", help="clip library holding the mirrored clip (default: the shipped one)")
+    zmi.add_argument("--out", help="checkpoint to write instead of the zoo's <name>.pt")
+    zmi.add_argument("--overwrite", action="store_true", help="replace a zoo skill of that name")
+    zmi.set_defaults(func=cmd_zoo_mirror)
     zrep = zsub.add_parser("report", help="markdown table of skill runs: reached metrics, steps, time, curve")
     zrep.add_argument("runs", nargs="+", help="skill run folders")
     zrep.set_defaults(func=cmd_zoo_report)

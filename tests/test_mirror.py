@@ -268,6 +268,25 @@ def test_wrapped_run_tracks_its_mirror(shipped_library, mirror, tmp_path, maps):
     assert res["fraction_tracked"] >= 0.9
 
 
+def test_cli_zoo_mirror(mirror_library, tmp_path, capsys):
+    """`hvc zoo mirror` writes the wrapped skill (the same weights as the function's) and
+    refuses a skill whose mirrored clip the library lacks, writing nothing."""
+    from hvc_core.runs.checkpoint import load_checkpoint
+    from hvc_core.skills.mirrored import save_mirrored_skill
+    out = tmp_path / "lt_mirror.pt"
+    assert main(["zoo", "mirror", str(ZOO_DIR / "left_turn.pt"), "--library", str(mirror_library), "--out", str(out)]) == 0
+    ref = load_checkpoint(save_mirrored_skill(ZOO_DIR / "left_turn.pt", tmp_path / "ref.pt", mirror_library))
+    got = load_checkpoint(out)
+    assert got["config"]["clip"] == "16_41_mirror"
+    for k, v in ref["learner"]["policy"].items():
+        assert torch.equal(got["learner"]["policy"][k], v), k
+    assert main(["zoo", "mirror", str(ZOO_DIR / "left_turn.pt"), "--library", str(mirror_library), "--out", str(out)]) == 2
+    capsys.readouterr()
+    bad = tmp_path / "rt_mirror.pt"
+    assert main(["zoo", "mirror", str(ZOO_DIR / "right_turn.pt"), "--library", str(mirror_library), "--out", str(bad)]) == 2
+    assert "16_49_mirror" in capsys.readouterr().err and not bad.exists()
+
+
 def test_save_mirrored_skill_refuses(tmp_path, maps, mirror_library):
     from hvc_core.runs.checkpoint import CheckpointError
     from hvc_core.skills.mirrored import save_mirrored_skill
