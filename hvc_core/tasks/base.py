@@ -43,26 +43,50 @@ class Task:
     substeps_matter = False  # a prop reacts after every physics step (target spheres)
     measure_name = ""
     texture_size: int | None = None  # image textures downsampled to at most this many texels a side
+    # Later episodes' layouts drawn by hvc itself: dm_control's random draws in dm_control's
+    # order, kept as numbers (`draw_layout`) and written into the compiled spec
+    # (`apply_layout`) instead of rebuilding dm_control's MJCF in Python and serialising it;
+    # each such task is tested to compile to dm_control's model (tests/test_fast_layouts.py).
+    fast_layout = False
+    _layout = None  # this episode's drawn layout, until the spec has it
+    _spec_ready = False
 
     def mjcf_compiled(self) -> None:
         """The model was just compiled from the definition's MJCF (not from an edited spec)."""
+        self._layout = None
+        self._spec_ready = True
 
     def definition(self, walker):
         """The dm_control composer task of basic_cmu_2019 for this walker."""
         raise NotImplementedError
 
     def regenerate(self, definition, rs: np.random.RandomState) -> None:
-        """A new arena layout in the definition's MJCF (dm_control's own distributions)."""
-        definition.initialize_episode_mjcf(rs)
+        """A new arena layout: drawn by hvc once a spec exists (`fast_layout`), else in the
+        definition's MJCF by dm_control's own distributions."""
+        self._layout = self.draw_layout(definition, rs) if self.fast_layout and self._spec_ready else None
+        if self._layout is None:
+            definition.initialize_episode_mjcf(rs)
+
+    def draw_layout(self, definition, rs: np.random.RandomState):
+        """dm_control's draws of a new layout, as numbers (tasks with `fast_layout`), or
+        None, having drawn nothing, where this arena's layout is not one hvc draws."""
+        raise NotImplementedError
+
+    def apply_layout(self, spec: mujoco.MjSpec, layout) -> None:
+        """Write a drawn layout into the compiled spec (tasks with `fast_layout`)."""
+        raise NotImplementedError
 
     def needs_recompile(self, definition, model: mujoco.MjModel) -> bool:
         """Whether the new layout in `definition` needs a fresh compile of the model."""
         return self.recompile_each_episode
 
     def edit_spec(self, definition, spec: mujoco.MjSpec) -> bool:
-        """Bring the compiled spec up to the definition's new layout in place, if this task
-        knows how (True), instead of converting dm_control's whole MJCF again (False)."""
-        return False
+        """Bring the compiled spec up to the new layout in place, if this task knows how
+        (True), instead of converting dm_control's whole MJCF again (False)."""
+        if self._layout is None:
+            return False
+        self.apply_layout(spec, self._layout)
+        return True
 
     def bind(self, definition, model: mujoco.MjModel, body: BodySim) -> None:
         """Index tables of this layout's compiled model."""

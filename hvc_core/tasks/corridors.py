@@ -13,6 +13,21 @@ import mujoco
 import numpy as np
 
 from hvc_core.tasks.base import Task
+from hvc_core.tasks.spec_edit import sync
+
+CORRIDOR_X_PADDING = 2.0  # dm_control.locomotion.arenas.corridors._CORRIDOR_X_PADDING
+WALL_THICKNESS = 0.16  # … _WALL_THICKNESS
+
+
+def _evaluate(value, rs):
+    from dm_control.composer import variation
+    return variation.evaluate(value, random_state=rs)
+
+
+def _fixed_corridor(arena) -> bool:
+    """Whether the corridor's own size is fixed (then a new layout moves only the boxes
+    inside it, and the planes, which the camera's GL context bakes in, stay)."""
+    return all(isinstance(v, (int, float)) for v in (arena._corridor_width, arena._corridor_length))
 
 
 class RunThroughCorridor(Task):
@@ -60,11 +75,45 @@ def _set_geom(g, el) -> None:
 class Walls(RunThroughCorridor):
     """A new layout moves and resizes the 25 wall boxes (one every 4 m from x = 2): the spec
     already compiled is edited and compiled again (the compiler rebuilds the collision
-    bounding volumes a moved box needs; tested equal to compiling dm_control's MJCF)."""
+    bounding volumes a moved box needs; tested equal to compiling dm_control's MJCF). From
+    the second episode on the boxes are drawn as `WallsCorridor.regenerate` draws them,
+    without its MJCF."""
 
     name = "walls"
 
+    fast_layout = True
+
+    def draw_layout(self, definition, rs):
+        """[(name, pos, size, rgba)] of the wall boxes, in dm_control's order of draws."""
+        a = definition.root_entity
+        if not _fixed_corridor(a):
+            return None
+        width, length = _evaluate(a._corridor_width, rs), _evaluate(a._corridor_length, rs)
+        x = _evaluate(a._wall_gap, rs) - CORRIDOR_X_PADDING
+        if a._include_initial_padding:
+            x += 2 * CORRIDOR_X_PADDING
+        side, walls = 0, []
+        while x < length:
+            w, h = _evaluate(a._wall_width, rs), _evaluate(a._wall_height, rs)
+            rgba = _evaluate(a._wall_rgba, rs)
+            if _evaluate(a._swap_wall_side, rs):
+                side = 1 - side
+            walls.append((f"wall_{len(walls)}", np.array([x, (2 * side - 1) * (width - w) / 2, h / 2]),
+                          np.array([WALL_THICKNESS / 2, w / 2, h / 2]), np.asarray(rgba, float)))
+            x += _evaluate(a._wall_gap, rs)
+        return walls
+
+    def apply_layout(self, spec, layout):
+        body = spec.body("walls")
+
+        def update(g, w):
+            g.name, g.pos, g.size, g.rgba = w
+
+        sync(spec, list(body.geoms), layout, lambda: body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX), update)
+
     def edit_spec(self, definition, spec) -> bool:
+        if self._layout is not None:
+            return super().edit_spec(definition, spec)
         walls = list(definition.root_entity._walls_body.geom)
         geoms = [spec.geom(w.full_identifier) for w in walls]
         if any(g is None for g in geoms) or len(spec.body("walls").geoms) != len(walls):
@@ -87,7 +136,41 @@ class Gaps(RunThroughCorridor):
 
     name = "gaps"
 
+    fast_layout = True
+
+    def draw_layout(self, definition, rs):
+        """[(name, pos, size, rgba)] of the platforms, in dm_control's order of draws."""
+        a = definition.root_entity
+        if not _fixed_corridor(a) or a._aesthetic != "default":
+            return None
+        width, length = _evaluate(a._corridor_width, rs), _evaluate(a._corridor_length, rs)
+        first = 3.0 * CORRIDOR_X_PADDING
+        boxes = [("start_floor", np.array([first / 2, 0, -WALL_THICKNESS]),
+                  np.array([first / 2, width / 2, WALL_THICKNESS]), np.asarray(_evaluate(a._ground_rgba, rs), float))]
+        x = first
+        while x < length:
+            n = _evaluate(a._platform_length, rs)
+            pos, size = np.array([x + n / 2, 0, -WALL_THICKNESS]), np.array([n / 2, width / 2, WALL_THICKNESS])
+            boxes.append((f"floor_{len(boxes) - 1}", pos, size, np.asarray(_evaluate(a._ground_rgba, rs), float)))
+            x += n + _evaluate(a._gap_length, rs)
+        return boxes
+
+    def apply_layout(self, spec, layout):
+        body = spec.body("ground")
+
+        def update(g, b):
+            g.name, g.pos, g.size, g.rgba = b
+
+        sync(spec, list(body.geoms), layout, lambda: body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX), update)
+
+    def ground_geom_names(self, definition) -> list[str]:
+        if self._layout is None:
+            return super().ground_geom_names(definition)
+        return [definition.root_entity._ground_plane.full_identifier] + [b[0] for b in self._layout]
+
     def edit_spec(self, definition, spec) -> bool:
+        if self._layout is not None:
+            return super().edit_spec(definition, spec)
         arena = definition.root_entity
         body = spec.body("ground")
         if body is None:

@@ -56,7 +56,6 @@ class MazeTask(Task):
     measure_name = "balls_collected"
     randomize_spawn_rotation = True
     texture_size = 256
-    fast_layout = False  # lay out later episodes straight into the spec (maze_layout)
 
     def regenerate(self, definition, rs):
         """A new maze whose layout, textures and targets all follow the episode's random
@@ -68,23 +67,15 @@ class MazeTask(Task):
             arena._maze = labmaze.RandomMaze(random_seed=int(rs.randint(2 ** 31)), **maze._random_seed_for_hvc)
             arena._maze._random_seed_for_hvc = maze._random_seed_for_hvc
         with _numpy_global_seed(int(rs.randint(2 ** 31))):
-            if self.fast_layout and getattr(self, "_spec_ready", False):
-                from hvc_core.tasks.maze_layout import draw_layout
-                self._layout = draw_layout(definition, rs)
-            else:
-                self._layout = None
-                definition.initialize_episode_mjcf(rs)
+            super().regenerate(definition, rs)
 
-    def mjcf_compiled(self):
-        self._layout = None
-        self._spec_ready = True
+    def draw_layout(self, definition, rs):
+        from hvc_core.tasks.maze_layout import draw_layout
+        return draw_layout(definition, rs)
 
-    def edit_spec(self, definition, spec) -> bool:
-        if getattr(self, "_layout", None) is None:
-            return False
+    def apply_layout(self, spec, layout):
         from hvc_core.tasks.maze_layout import apply_layout
-        apply_layout(spec, self._layout)
-        return True
+        apply_layout(spec, layout)
 
     def ground_geom_names(self, definition) -> list[str]:
         """The maze's ground is one plane under the floor tiles, the same every episode."""
@@ -94,7 +85,7 @@ class MazeTask(Task):
 
     def _target_names(self, definition) -> list[tuple[str, str, int]]:
         """(geom, material, kind) of this episode's target spheres."""
-        if getattr(self, "_layout", None) is not None:
+        if self._layout is not None:
             return [(p + "geom", p + "target_sphere", int(p.split("_")[1])) for p, *_ in self._layout.targets]
         return [(t.geom.full_identifier, t.material.full_identifier, kind)
                 for kind, group in enumerate(definition._active_targets) for t in group]

@@ -18,6 +18,8 @@ import string
 import mujoco
 import numpy as np
 
+from hvc_core.tasks.spec_edit import set_texture, sync
+
 WALL_GEOM_GROUP = 3  # dm_control.locomotion.arenas.mazes._WALL_GEOM_GROUP
 DEFAULT_FLOOR_CHAR = "."
 XYAXES = {"x": {-1: [0, -1, 0, 0, 0, 1], 1: [0, 1, 0, 0, 0, 1]},
@@ -145,28 +147,6 @@ def _is_layout(name: str) -> bool:
     return name.startswith("wall") or name.startswith("floor_")
 
 
-def _sync(spec, existing: list, wanted: list, add, update) -> None:
-    """Bring a run of spec elements to `wanted`: the first ones updated in place, the
-    missing added after them, the rest deleted (in place is ~20× cheaper than delete + add,
-    and keeps dm_control's order). Names must stay unique at every assignment, so the old
-    ones are moved out of the way first."""
-    for i, el in enumerate(existing):
-        for e in el if isinstance(el, tuple) else (el,):
-            e.name = f"~{i}~{e.name}"
-    for el, w in zip(existing, wanted):
-        update(el, w)
-    for el in existing[len(wanted):]:
-        spec.delete(el)
-    for w in wanted[len(existing):]:
-        update(add(), w)
-
-
-def _set_textures(material, texture: str) -> None:
-    textures = [""] * len(material.textures)
-    textures[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)] = texture
-    material.textures = textures
-
-
 def apply_layout(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
     """Bring the spec's walls, texturing/floor planes, their materials and the target
     spheres to `layout`'s."""
@@ -175,7 +155,7 @@ def apply_layout(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
 
     def material(m, w):
         m.name, m.texrepeat = w[0], np.asarray(w[2], float)
-        _set_textures(m, w[1])
+        set_texture(m, w[1])
 
     def plane(g, p):
         g.name, g.pos, g.size, g.quat, g.material = p.name, p.pos, p.size, p.quat, p.material
@@ -184,12 +164,12 @@ def apply_layout(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
     def wall(g, w):
         g.name, g.pos, g.size = w
 
-    _sync(spec, [m for m in spec.materials if _is_layout(m.name)], layout.materials,
+    sync(spec, [m for m in spec.materials if _is_layout(m.name)], layout.materials,
           lambda: spec.add_material(default=arena), material)
-    _sync(spec, [g for g in spec.worldbody.geoms if _is_layout(g.name)], layout.planes,
+    sync(spec, [g for g in spec.worldbody.geoms if _is_layout(g.name)], layout.planes,
           lambda: spec.worldbody.add_geom(default=arena, type=mujoco.mjtGeom.mjGEOM_PLANE, contype=0, conaffinity=0),
           plane)
-    _sync(spec, list(maze_body.geoms), layout.walls,
+    sync(spec, list(maze_body.geoms), layout.walls,
           lambda: maze_body.add_geom(default=arena, type=mujoco.mjtGeom.mjGEOM_BOX, group=WALL_GEOM_GROUP), wall)
 
     bodies = [b for b in spec.worldbody.bodies if b.name.startswith("target_")]
@@ -206,14 +186,9 @@ def apply_layout(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
         body.name, body.pos = prefix, pos
         texture.name, texture.rgb1, texture.rgb2 = prefix + "target_sphere", rgb1, rgb2
         mat.name = prefix + "target_sphere"
-        _set_textures(mat, mat.name)
+        set_texture(mat, mat.name)
         geom = body.geoms[0] if body.geoms else body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=[0, 0, 1])
         geom.name, geom.size, geom.material = prefix + "geom", [radius, 0, 0], mat.name
         geom.margin, geom.gap = -2 * radius, 2 * radius
 
-    for b, tex, mat in existing[len(layout.targets):]:  # _sync deletes one element per entry
-        spec.delete(tex)
-        spec.delete(mat)
-    _sync(spec, [e for e in existing[:len(layout.targets)]], layout.targets, add_target, target)
-    for b, _, _ in existing[len(layout.targets):]:
-        spec.delete(b)
+    sync(spec, existing, layout.targets, add_target, target)

@@ -1,6 +1,7 @@
-"""forage's fast maze (hvc_core/tasks/maze_layout.py) against dm_control's own: for the same
-seeds the spec edited in place compiles to the model that dm_control's MJCF compiles to,
-spawns the walker in the same place and steps to the same rewards."""
+"""The layouts hvc draws itself (forage's maze, hvc_core/tasks/maze_layout.py; the walls and
+the gaps corridors) against dm_control's own: for the same seeds the spec edited in place
+compiles to the model that dm_control's MJCF compiles to, spawns the walker in the same
+place, renders the same frame and steps to the same rewards."""
 import mujoco
 import numpy as np
 import pytest
@@ -10,8 +11,11 @@ from hvc_core.tasks import TaskEnv, make_task
 SEEDS = (0, 1, 2, 3)
 
 
-def _env(fast: bool) -> TaskEnv:
-    task = make_task("forage")
+FAST = ("forage", "walls", "gaps")
+
+
+def _env(name: str, fast: bool) -> TaskEnv:
+    task = make_task(name)
     task.fast_layout = fast
     return TaskEnv(task, start="upright", seed=0)
 
@@ -30,9 +34,9 @@ def _material_table(model):
     return out
 
 
-@pytest.fixture(scope="module")
-def envs():
-    fast, slow = _env(True), _env(False)
+@pytest.fixture(scope="module", params=FAST)
+def envs(request):
+    fast, slow = _env(request.param, True), _env(request.param, False)
     yield fast, slow
     fast.close()
     slow.close()
@@ -59,7 +63,10 @@ def test_fast_layout_compiles_to_dm_controls_model(envs):
         assert _material_table(a) == _material_table(b)
         assert sorted(_names(a, mujoco.mjtObj.mjOBJ_TEXTURE, a.ntex)) == sorted(_names(b, mujoco.mjtObj.mjOBJ_TEXTURE, b.ntex))
         np.testing.assert_array_equal(fast.data.qpos, slow.data.qpos)  # the same spawn and heading
-        assert len(fast.task.targets) == len(slow.task.targets) > 0
+        np.testing.assert_array_equal(fast.task.ground_geom_mask, slow.task.ground_geom_mask)
+        assert fast.task.ground_geom_mask.sum() >= 1
+        if hasattr(slow.task, "targets"):
+            assert len(fast.task.targets) == len(slow.task.targets) > 0
         np.testing.assert_array_equal(of["egocentric"], os_["egocentric"])
     assert edited == len(SEEDS) - 1  # every episode after the first took the fast path
 
@@ -81,10 +88,11 @@ def test_fast_layout_steps_like_dm_controls_model(envs):
         assert fast.measure() == slow.measure()
 
 
-def test_a_moved_target_pays_where_it_stands(envs):
-    """Put the walker's root on the last target of a fast-path episode: that sphere, and
-    only it, is found and pays its reward."""
-    fast, _ = envs
+def test_a_moved_target_pays_where_it_stands():
+    """Put the walker's root on the last target of a fast-path maze: that sphere, and only
+    it, is found and pays its reward."""
+    fast = _env("forage", True)
+    fast.reset(0)
     fast.reset(9)
     d, m = fast.data, fast.model
     geom, _, reward, _ = fast.task.targets[-1]
@@ -95,3 +103,4 @@ def test_a_moved_target_pays_where_it_stands(envs):
     fast.task.substep(d)
     assert fast.task.activated[-1] and fast.task.activated.sum() == 1
     assert fast.task.reward(d) == pytest.approx(reward)
+    fast.close()
