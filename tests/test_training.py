@@ -92,7 +92,8 @@ def test_resume_continues_and_refuses_other_config(tmp_path):
 def test_bare_resume_keeps_the_runs_budget_and_schedule(tmp_path):
     """`train-ll --resume` without --steps/--actors/--eval-every continues the run's own budget
     and intervals; given again, they change (the resumable keys)."""
-    from hvc_core.cli import DEFAULT_TRAIN_STEPS, build_parser, train_config
+    from hvc_core.cli import build_parser
+    from hvc_core.cli_skills import DEFAULT_TRAIN_STEPS, train_config
     from hvc_core.skills.tracker import config_to_dict
 
     run = tmp_path / "run"
