@@ -114,7 +114,7 @@ def test_each_new_layout_is_the_model_dm_control_compiles(name):
     assert differ == []
     if task.texture_size:
         assert env.model.tex_width.max() <= task.texture_size < fresh.tex_width.max()
-        fresh = compile_mjcf(env.definition.root_entity.mjcf_model, task.texture_size)
+        fresh = compile_mjcf(env.definition.root_entity.mjcf_model, task.texture_size, task.skybox_size)
         assert [k for k in textures if not np.array_equal(getattr(env.model, k), getattr(fresh, k))] == []
     if env.vision:
         data = mujoco.MjData(fresh)

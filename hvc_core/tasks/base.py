@@ -43,6 +43,7 @@ class Task:
     substeps_matter = False  # a prop reacts after every physics step (target spheres)
     measure_name = ""
     texture_size: int | None = None  # image textures downsampled to at most this many texels a side
+    skybox_size: int | None = None  # … and the skybox's (the agent camera never draws it)
     # Later episodes' layouts drawn by hvc itself: dm_control's random draws in dm_control's
     # order, kept as numbers (`draw_layout`) and written into the compiled spec
     # (`apply_layout`) instead of rebuilding dm_control's MJCF in Python and serialising it;
@@ -145,19 +146,26 @@ def _geom_id(model: mujoco.MjModel, name: str) -> int:
     return i
 
 
-def compile_mjcf(root, texture_size: int | None = None) -> mujoco.MjModel:
+def compile_mjcf(root, texture_size: int | None = None, skybox_size: int | None = None) -> mujoco.MjModel:
     """Compile a dm_control MJCF root with the SPEC's physics time step (as
     `mjcf.Physics.from_mjcf_model` does, tested equal)."""
-    return mjcf_spec(root, texture_size).compile()
+    return mjcf_spec(root, texture_size, skybox_size).compile()
 
 
-def mjcf_spec(root, texture_size: int | None = None) -> mujoco.MjSpec:
+SKYBOX_FILES = ("file", "fileback", "filedown", "filefront", "fileleft", "fileright", "fileup")
+
+
+def mjcf_spec(root, texture_size: int | None = None, skybox_size: int | None = None) -> mujoco.MjSpec:
     """The MuJoCo spec of a dm_control MJCF root (its XML and assets), its PNG textures
-    downsampled to at most `texture_size` texels a side when given."""
+    downsampled to at most `texture_size` texels a side when given, the skybox's to
+    `skybox_size` (default: as the others)."""
     root.option.timestep = PHYSICS_TIMESTEP
     assets = root.get_assets()
-    if texture_size:
-        assets = {k: _downsampled_png(k, v, texture_size) if k.endswith(".png") else v for k, v in assets.items()}
+    if texture_size or skybox_size:
+        sky = {getattr(t, k).get_vfs_filename() for t in root.find_all("texture") if t.type == "skybox"
+               for k in SKYBOX_FILES if getattr(t, k, None) is not None}
+        size = lambda k: (skybox_size or texture_size) if k in sky else texture_size
+        assets = {k: _downsampled_png(k, v, size(k)) if k.endswith(".png") and size(k) else v for k, v in assets.items()}
     return mujoco.MjSpec.from_string(root.to_xml_string(), assets=assets)
 
 
@@ -214,7 +222,7 @@ class TaskEnv:
         """Compile this episode's layout: from dm_control's MJCF, or (`edited`) from the spec
         the task has just brought up to date (no XML round trip: ~3 ms instead of ~50)."""
         if not edited:
-            self.spec = mjcf_spec(self.definition.root_entity.mjcf_model, self.task.texture_size)
+            self.spec = mjcf_spec(self.definition.root_entity.mjcf_model, self.task.texture_size, self.task.skybox_size)
         self.model = self.spec.compile()
         if not edited:
             self.task.mjcf_compiled()

@@ -56,6 +56,7 @@ class MazeTask(Task):
     measure_name = "balls_collected"
     randomize_spawn_rotation = True
     texture_size = 256
+    skybox_size = 64  # seen only by the third-person video camera
 
     def regenerate(self, definition, rs):
         """A new maze whose layout, textures and targets all follow the episode's random
