@@ -180,8 +180,7 @@ class Gaps(RunThroughCorridor):
         for el in arena._ground_body.geom:
             g = body.add_geom(name=el.full_identifier, type=mujoco.mjtGeom.mjGEOM_BOX)
             _set_geom(g, el)
-        plane = spec.geom(arena._ground_plane.full_identifier) if arena._ground_plane.name else None
-        return plane is not None or True
+        return True  # the ground plane dm_control moves is the same every layout
 
     def arena(self):
         from dm_control.composer.variation import distributions
