@@ -510,8 +510,10 @@ def test_demo_runs_every_step_on_the_shipped_default(tmp_path, capsys):
     """The main command end to end (small budgets): each step it runs through the parser."""
     assert main(["demo", "--steps", "20", "--vision-steps", "5", "--episodes", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    table = [line.split() for line in out.split("== shipped skills")[1].splitlines()[2:8]]
-    assert [row[0] for row in table] == ["left_turn", "right_turn", "run", "stand", "steerable", "switching"]
+    jumps = [f"jump_{c}{m}" for c in ("13_11", "13_32", "16_06", "16_07") for m in ("", "_mirror")]
+    names = jumps + ["left_turn", "right_turn", "run", "stand", "steerable", "switching"]
+    table = [line.split() for line in out.split("== shipped skills")[1].splitlines()[2:2 + len(names)]]
+    assert [row[0] for row in table] == names
     assert all(0 < float(row[-2]) <= 1 for row in table)  # mean reward (the clip column may be empty)
     frags = json.loads((tmp_path / "fragments.json").read_text())
     assert len(frags["fragments"]) == 61
