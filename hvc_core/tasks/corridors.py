@@ -72,6 +72,14 @@ def _set_geom(g, el) -> None:
         g.rgba = np.asarray(el.rgba, float)
 
 
+def _sync_boxes(body, spec, boxes) -> None:
+    """Bring a body's box geoms to `boxes` [(name, pos, size, rgba)] in place."""
+    def update(geom, box):
+        geom.name, geom.pos, geom.size, geom.rgba = box
+
+    sync(spec, list(body.geoms), boxes, lambda: body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX), update)
+
+
 class Walls(RunThroughCorridor):
     """A new layout moves and resizes the 25 wall boxes (one every 4 m from x = 2): the spec
     already compiled is edited and compiled again (the compiler rebuilds the collision
@@ -104,12 +112,7 @@ class Walls(RunThroughCorridor):
         return walls
 
     def apply_layout(self, spec, layout):
-        body = spec.body("walls")
-
-        def update(g, w):
-            g.name, g.pos, g.size, g.rgba = w
-
-        sync(spec, list(body.geoms), layout, lambda: body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX), update)
+        _sync_boxes(spec.body("walls"), spec, layout)
 
     def edit_spec(self, definition, spec) -> bool:
         if self._layout is not None:
@@ -135,7 +138,6 @@ class Gaps(RunThroughCorridor):
     equal to compiling dm_control's MJCF)."""
 
     name = "gaps"
-
     fast_layout = True
 
     def draw_layout(self, definition, rs):
@@ -156,12 +158,7 @@ class Gaps(RunThroughCorridor):
         return boxes
 
     def apply_layout(self, spec, layout):
-        body = spec.body("ground")
-
-        def update(g, b):
-            g.name, g.pos, g.size, g.rgba = b
-
-        sync(spec, list(body.geoms), layout, lambda: body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX), update)
+        _sync_boxes(spec.body("ground"), spec, layout)
 
     def ground_geom_names(self, definition) -> list[str]:
         if self._layout is None:
