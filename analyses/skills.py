@@ -2,11 +2,17 @@
 tracking error over time, and the clip's retarget fit error."""
 from __future__ import annotations
 
+import hashlib
+import os
+import pickle
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+
+DEFAULT_SKILL = "zoo/run"  # what the Skills page opens on (and `hvc demo` renders ahead)
 
 
 def available_skills(runs_dir: str | Path | None = None) -> dict[str, Path]:
@@ -65,3 +71,38 @@ def video_bytes(frames: list[np.ndarray], fps: float) -> bytes:
         path = Path(d) / "v.mp4"
         write_video(path, frames, fps)
         return path.read_bytes()
+
+
+def cache_dir() -> Path:
+    """Where rendered skill views are kept between sessions: $HVC_CACHE_DIR or ~/.cache/hvc."""
+    return Path(os.environ.get("HVC_CACHE_DIR", Path.home() / ".cache" / "hvc"))
+
+
+def skill_view(checkpoint: str | Path, start_frame: int = 0, max_steps: int = 120,
+               cache: str | Path | None = None) -> dict:
+    """What the Skills page shows for one skill and start frame: the reference and physics
+    videos (MP4 bytes), per-step energies and rewards, the clip's summary and fit error per
+    frame. Kept on disk under `cache` (default `cache_dir()`), keyed by the checkpoint's path,
+    size and modification time, so a view rendered once, or by `hvc demo`, opens at once."""
+    from analyses.catalog import stamp
+    from hvc_core.io import atomic_path
+    key = hashlib.sha256(repr((stamp(checkpoint), int(start_frame), int(max_steps))).encode()).hexdigest()[:24]
+    path = Path(cache if cache is not None else cache_dir()) / "skills" / f"{key}.pkl"
+    if path.is_file():
+        try:
+            with open(path, "rb") as f:
+                return pickle.load(f)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            pass  # a damaged cache entry is rendered again
+    r = rollout(checkpoint, start_frame, max_steps=max_steps)
+    fps = r["clip"].frame_rate
+    view = {"physics": video_bytes(r["physics_frames"], fps), "reference": video_bytes(r["reference_frames"], fps),
+            "energies": r["energies"], "rewards": r["rewards"], "steps": r["steps"], "budget": r["budget"],
+            "fell": r["fell"], "clip": r["clip"].summary(), "fit_per_frame": r["clip"].fit_error_per_frame,
+            "config": r["config"]}
+    try:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            pickle.dump(view, f)
+    except OSError:
+        pass  # a read-only cache folder costs a re-render next time, nothing else
+    return view

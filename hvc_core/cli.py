@@ -271,6 +271,9 @@ def cmd_demo(args) -> int:
         write_video(out / "run_rollout.mp4", frames, r["clip"].frame_rate)
         print(f"\nrollout video (reference | physics) of the run skill from held-out start {start}: "
               f"{out / 'run_rollout.mp4'} ({r['steps']} steps{', fell' if r['fell'] else ''})")
+        from analyses.skills import cache_dir, skill_view
+        skill_view(zoo["run"], 0)  # the Skills page's first view, rendered ahead into the disk cache
+        print(f"Skills page's first view (zoo/run from frame 0) rendered into {cache_dir() / 'skills'}")
     from hvc_core.highlevel.demo import demo_high_level
     report = demo_high_level(out, episodes=args.hl_episodes)
     if report:

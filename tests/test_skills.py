@@ -1,6 +1,7 @@
 """Controllers, fragments and the skill CLI."""
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from hvc_core.cli import main
 from hvc_core.skills.controllers import STEER_RANGE, SteerableEnv, SwitchingEnv, load_transitions, DEFAULT_TRANSITIONS
 from hvc_core.skills.learner import LearnerConfig
 from hvc_core.skills.tracker import SkillConfig, SkillTrainer
+from hvc_core.skills.zoo import ZOO_DIR
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
 from hvc_core.tracking.reward import tracking_reward
 from hvc_core.training.system import SystemConfig
@@ -536,3 +538,35 @@ def test_transition_graph_file_on_a_base_graph(tmp_path):
     (tmp_path / "missing.json").write_text(json.dumps({"base": "nothing.json"}))
     with pytest.raises(FileNotFoundError, match="nothing.json"):
         load_transitions(tmp_path / "missing.json")
+
+
+def test_skill_view_is_kept_on_disk_and_redone_when_the_checkpoint_changes(tmp_path, monkeypatch):
+    """The Skills page's view of a skill: rendered once, then read back from the disk cache;
+    a changed checkpoint file (new mtime) is rendered again."""
+    import shutil
+
+    import analyses.skills as skills_mod
+    ck = tmp_path / "run.pt"
+    shutil.copy(ZOO_DIR / "run.pt", ck)
+    calls = []
+    real = skills_mod.rollout
+
+    def counted(*a, **k):
+        calls.append(a)
+        return real(*a, **k)
+
+    monkeypatch.setattr(skills_mod, "rollout", counted)
+    first = skills_mod.skill_view(ck, 2, max_steps=4, cache=tmp_path / "cache")
+    assert len(calls) == 1 and first["steps"] == 4 and first["clip"]["id"] == "09_04"
+    assert first["physics"][4:8] == b"ftyp" and first["reference"][4:8] == b"ftyp"
+    again = skills_mod.skill_view(ck, 2, max_steps=4, cache=tmp_path / "cache")
+    assert len(calls) == 1 and again["rewards"] == first["rewards"] and again["physics"] == first["physics"]
+    skills_mod.skill_view(ck, 3, max_steps=4, cache=tmp_path / "cache")  # another start frame: a new view
+    assert len(calls) == 2
+    os.utime(ck, ns=(ck.stat().st_atime_ns, ck.stat().st_mtime_ns + 10**9))
+    skills_mod.skill_view(ck, 2, max_steps=4, cache=tmp_path / "cache")
+    assert len(calls) == 3
+    for p in (tmp_path / "cache" / "skills").glob("*.pkl"):
+        p.write_bytes(b"x")  # a damaged entry is rendered again, not an error
+    assert skills_mod.skill_view(ck, 2, max_steps=4, cache=tmp_path / "cache")["steps"] == 4
+    assert len(calls) == 4

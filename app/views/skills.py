@@ -4,28 +4,25 @@ import altair as alt
 import pandas as pd
 import streamlit as st
 
-from analyses.skills import available_skills, rollout, video_bytes
+from analyses.catalog import stamp as stamp_of
+from analyses.skills import DEFAULT_SKILL, available_skills, skill_view
 
 st.title("Skills")
 skills = available_skills(st.session_state["runs_dir"])
 if not skills:
     st.info("No skills yet: train one with `hvc train-ll`, or use a checkout with the shipped zoo.")
     st.stop()
-name = st.selectbox("skill", list(skills))
+names = list(skills)
+name = st.selectbox("skill", names, index=names.index(DEFAULT_SKILL) if DEFAULT_SKILL in names else 0)
 start = st.number_input("start frame", min_value=0, value=0, step=1)
 
 
 @st.cache_data(show_spinner="rolling out the policy …", max_entries=8)
-def cached_rollout(path: str, start_frame: int):
-    r = rollout(path, start_frame, max_steps=120)
-    fps = r["clip"].frame_rate
-    return {"physics": video_bytes(r["physics_frames"], fps), "reference": video_bytes(r["reference_frames"], fps),
-            "energies": r["energies"], "rewards": r["rewards"], "steps": r["steps"], "budget": r["budget"],
-            "fell": r["fell"], "clip": r["clip"].summary(), "fit_per_frame": r["clip"].fit_error_per_frame,
-            "config": r["config"]}
+def cached_view(path: str, start_frame: int, stamp: tuple):
+    return skill_view(path, start_frame)
 
 
-r = cached_rollout(str(skills[name]), int(start))
+r = cached_view(str(skills[name]), int(start), stamp_of(skills[name]))
 c = r["clip"]
 cols = st.columns(4)
 cols[0].metric("clip", c["id"])
