@@ -59,3 +59,36 @@ def test_a_clip_library_whose_fields_disagree_on_the_frame_count_is_refused(tmp_
     assert main(["mocap", "list", "--library", str(lib)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "clip '09_04' has 22 poses" in err[0] and "'qvel': 17" in err[0], err
+
+
+CORE = ["stand", "run", "left_turn", "right_turn"]
+JUMPS = [f"jump_{c}{m}" for c in ("13_11", "13_32", "16_06", "16_07") for m in ("", "_mirror")]
+TASK_LIBRARIES = {  # the paper's Table 2 and the behaviour ablation, as shipped
+    "hvc_core/data/fragments.json": CORE,
+    "hvc_core/data/fragments/forage.json": CORE + ["walk_turn_16_27", "walk_turn_16_20"],
+    "hvc_core/data/fragments/heterogeneous_forage.json":
+        CORE + ["turn_left_16_51", "turn_right_16_53", "about_face_91_53", "about_face_91_53_mirror"],
+    "hvc_core/data/fragments/gaps.json": CORE + JUMPS,
+    "hvc_core/data/fragments/redundant.json":
+        CORE + ["turn_left_16_51", "turn_right_16_53", "walk_turn_16_27", "walk_turn_16_20"],
+    "hvc_core/data/fragments/extraneous.json":
+        CORE + ["jump_16_07", "jump_16_07_mirror", "about_face_91_53", "about_face_91_53_mirror"],
+}
+
+
+@pytest.mark.parametrize("path", sorted(TASK_LIBRARIES))
+def test_the_shipped_task_libraries_cut_their_zoo_skills(path):
+    """Each task library holds its skills, in order, each cut from the shipped zoo skill of
+    that name along the clip that skill tracks, in 3-step fragments from frame 0."""
+    from hvc_core.skills.tracker import load_policy
+    lib = load_fragments(path)
+    assert [s["skill"] for s in lib["skills"]] == TASK_LIBRARIES[path]
+    assert lib["length"] == 3 and lib["duplicate"] == 1
+    for s in lib["skills"]:
+        assert s["checkpoint"] == f"hvc_core/data/skills/{s['skill']}.pt"
+        assert load_policy(s["checkpoint"])[1]["clip"] == s["clip"]
+        frags = [f for f in lib["fragments"] if f["skill"] == s["skill"]]
+        assert len(frags) == s["fragments"] > 0
+        assert [f["start_frame"] for f in frags] == [3 * i for i in range(len(frags))]
+        assert all(f["clip"] == s["clip"] for f in frags)
+    assert [f["id"] for f in lib["fragments"]] == list(range(len(lib["fragments"])))
