@@ -513,7 +513,8 @@ def test_demo_runs_every_step_on_the_shipped_default(tmp_path, capsys):
     assert main(["demo", "--steps", "20", "--vision-steps", "5", "--episodes", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     jumps = [f"jump_{c}{m}" for c in ("13_11", "13_32", "16_06", "16_07") for m in ("", "_mirror")]
-    others = ["about_face_91_53", "about_face_91_53_mirror", "turn_left_16_51", "turn_right_16_53", "walk_turn_16_20", "walk_turn_16_27"]
+    others = ["about_face_91_53", "about_face_91_53_mirror", "turn_left_16_51", "turn_right_16_53", "walk_12_01",
+              "walk_turn_16_20", "walk_turn_16_27"]
     names = sorted(jumps + others + ["left_turn", "right_turn", "run", "stand", "steerable", "switching"])
     table = [line.split() for line in out.split("== shipped skills")[1].splitlines()[2:2 + len(names)]]
     assert [row[0] for row in table] == names
