@@ -146,12 +146,28 @@ def override(spec: dict, seeds: list[int] | None = None, steps: int | None = Non
 
 def ship_sweep(root: str | Path, dest: str | Path) -> Path:
     """Copy a sweep's index and each run's config and metric log (no checkpoints, no replay,
-    no TensorBoard events) to `dest`, the shipped form the Ablations and Compare pages read."""
+    no TensorBoard events) to `dest`, the shipped form the Ablations and Compare pages read.
+
+    Shipping into a folder that already holds a shipped form of the same sweep merges: a run
+    finished there and not finished in `root` (say seed 0 of an earlier session, whose run
+    folders are gone, before seed 1 is shipped) keeps its files and its index entry."""
     import shutil
     root, dest = Path(root), Path(dest)
     index = read_json(root / "index.json", "sweep index")
+    kept = {}
+    if (dest / "index.json").is_file():
+        before = read_json(dest / "index.json", "shipped sweep index")
+        if before.get("name") != index["name"]:
+            raise SweepError(f"{dest}: holds the shipped sweep {before.get('name')!r}, not {index['name']!r}")
+        kept = {r["name"]: r for r in before["runs"]
+                if r["status"] == "finished" and (dest / r["folder"] / "metrics.jsonl").is_file()}
     dest.mkdir(parents=True, exist_ok=True)
+    runs = []
     for r in index["runs"]:
+        if r["status"] != "finished" and r["name"] in kept:
+            runs.append(kept[r["name"]])
+            continue
+        runs.append(r)
         src = root / r["folder"]
         if not (src / "metrics.jsonl").is_file():
             continue
@@ -159,20 +175,27 @@ def ship_sweep(root: str | Path, dest: str | Path) -> Path:
         for name in ("config.json", "metrics.jsonl"):
             if (src / name).is_file():
                 shutil.copyfile(src / name, dest / r["folder"] / name)
-    write_json_atomic(dest / "index.json", index)
+    seeds_run = sorted({r["seed"] for r in runs if r["status"] == "finished"})
+    write_json_atomic(dest / "index.json", {**index, "seeds_run": seeds_run, "runs": runs})
     return dest
 
 
 def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | None = None,
           ray_address: str | None = None, serial: bool = False, progress: bool = True,
-          seeds: list[int] | None = None, steps: int | None = None) -> dict:
-    """Run (or continue) a sweep (optionally only some of its seeds, or another budget, see
-    `override`); returns its index, which lists every seed's runs with their status."""
+          seeds: list[int] | None = None, steps: int | None = None, only: list[str] | None = None) -> dict:
+    """Run (or continue) a sweep (optionally only some of its seeds, only the grid points of
+    some labels, or another budget, see `override`); returns its index, which lists every
+    run of the spec with its status."""
     spec = override(load_spec(spec_path), None, steps)  # the index lists every seed's runs
     chosen = set(override(spec, seeds)["seeds"])
     root = Path(out) if out is not None else Path("runs") / "sweeps" / spec["name"]
     root.mkdir(parents=True, exist_ok=True)
     runs = expand(spec)
+    labels = list(dict.fromkeys(r.label for r in runs))
+    if only is not None:
+        unknown = [x for x in only if x not in labels]
+        if unknown:
+            raise SweepError(f"labels {unknown} are not in the sweep's grid (its labels: {', '.join(labels)})")
     index_path = root / "index.json"
     index = {"name": spec["name"], "spec": spec, "seeds_run": sorted(chosen), "runs": []}
     for r in runs:
@@ -180,7 +203,8 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | 
         index["runs"].append({"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
                               "params": r.params, "status": run_status(folder, spec["steps"])})
     write_json_atomic(index_path, index)
-    todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished" and r.seed in chosen]
+    todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished" and r.seed in chosen
+            and (only is None or r.label in only)]
 
     def mark(i, status, result=None):
         index["runs"][i]["status"] = status

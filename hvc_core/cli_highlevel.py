@@ -116,6 +116,8 @@ def add_parsers(sub, CliError) -> None:
     sw.add_argument("--serial", action="store_true", help="one run after another in this process")
     sw.add_argument("--seeds", default=None, help="comma-separated subset of the spec's seeds, e.g. 0")
     sw.add_argument("--steps", type=int, default=None, help="env steps per run instead of the spec's")
+    sw.add_argument("--only", default=None, help="comma-separated subset of the grid's labels, e.g. dup2,dup4 "
+                                                 "(the index still lists every run)")
     sw.add_argument("--ship", default=None, help="afterwards copy index, configs and metric logs here "
                     "(e.g. hvc_core/data/sweeps/<name>)")
     sw.add_argument("--json", action="store_true")
@@ -171,13 +173,17 @@ def make_sweep(CliError):
         except ValueError:
             raise CliError(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 0,1") from None
         try:
+            only = [x for x in args.only.split(",") if x] if args.only else None
             index = sweep(args.spec, out=args.out, parallel=args.actors, ray_address=args.ray_address,
-                          serial=args.serial, progress=not args.json, seeds=seeds, steps=args.steps)
+                          serial=args.serial, progress=not args.json, seeds=seeds, steps=args.steps, only=only)
         except SweepError as e:
             raise CliError(str(e)) from None
         if args.ship:
             root = Path(args.out) if args.out else Path("runs") / "sweeps" / load_spec(args.spec)["name"]
-            ship_sweep(root, args.ship)
+            try:
+                ship_sweep(root, args.ship)
+            except SweepError as e:
+                raise CliError(str(e)) from None
         if args.json:
             print(json.dumps(index, indent=2))
         else:

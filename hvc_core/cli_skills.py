@@ -64,6 +64,20 @@ def train_config(args):
         if args.distill_iterations < 1:
             raise CliError(f"--distill-iterations must be at least 1, got {args.distill_iterations}")
         cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, iterations=args.distill_iterations))
+    if args.handover_from or args.handover_fraction is not None:
+        from hvc_core.skills.handover import check_handover
+        if args.controller != "clip":
+            raise CliError("--handover-from: only single-clip skills take handover starts")
+        if not args.handover_from:
+            raise CliError("--handover-fraction: give --handover-from too")
+        h = dataclasses.replace(cfg.handover, skills=tuple(x for x in args.handover_from.split(",") if x))
+        if args.handover_fraction is not None:
+            h = dataclasses.replace(h, fraction=args.handover_fraction)
+        try:
+            check_handover(h)
+        except (ValueError, FileNotFoundError) as e:
+            raise CliError(f"--handover-from/--handover-fraction: {str(e).strip(chr(34))}") from None
+        cfg = dataclasses.replace(cfg, handover=h)
     if args.eval_every:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every, checkpoint_every=args.eval_every,
                                   log_every=max(100, args.eval_every // 10))
@@ -309,6 +323,10 @@ def add_parsers(sub) -> None:
                                        "('zoo' or a folder of <behaviour>.pt)")
     tll.add_argument("--distill-iterations", type=int, help="DAgger iterations with --experts (default 6: "
                      "the experts drive the first, the student the rest)")
+    tll.add_argument("--handover-from", help="comma-separated zoo skills (e.g. stand,left_turn,right_turn) whose "
+                     "states start a share of the training episodes, as a cold switch into this clip would "
+                     "(not the paper's method; docs/skills.md)")
+    tll.add_argument("--handover-fraction", type=float, help="share of training episodes started so (default 0.5)")
     tll.add_argument("--seed", type=int, default=0)
     tll.add_argument("--json", action="store_true")
     tll.set_defaults(func=cmd_train_ll)

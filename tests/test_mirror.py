@@ -8,7 +8,7 @@ import torch
 from hvc_core.cli import main
 from hvc_core.mocap.clip_library import load_library, save_library
 from hvc_core.mocap.mirror import ClipMirror, mirror_category, mirror_id
-from hvc_core.skills.controllers import _heading
+from hvc_core.tracking.env import root_heading as _heading
 from hvc_core.skills.zoo import ZOO_DIR
 
 IMPORTED = ("16_41", "09_04", "16_49", "77_02")  # left turn, run (cyclic), right turn, stand

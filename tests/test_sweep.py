@@ -97,3 +97,30 @@ def test_partial_sweep_then_shipped_form(tmp_path):
         assert sorted(p.name for p in (shipped / r["folder"]).iterdir()) == ["config.json", "metrics.jsonl"]
         assert (shipped / r["folder"] / "metrics.jsonl").read_bytes() == (out / r["folder"] / "metrics.jsonl").read_bytes()
     assert json.loads((shipped / "index.json").read_text())["runs"] == again["runs"]
+
+
+def test_only_some_labels_and_shipping_merges_into_an_earlier_shipped_form(tmp_path):
+    spec = tmp_path / "s.yaml"
+    spec.write_text(SPEC.format(steps=150))
+    with pytest.raises(SweepError, match=r"labels \['len7'\]"):
+        sweep(spec, out=tmp_path / "bad", serial=True, progress=False, only=["len7"])
+    first = tmp_path / "session1"  # one session: seed 0 of len10 only, shipped
+    index = sweep(spec, out=first, serial=True, progress=False, seeds=[0], only=["len10"])
+    assert {r["name"]: r["status"] for r in index["runs"]} == {
+        "len3-seed0": "pending", "len3-seed1": "pending", "len10-seed0": "finished", "len10-seed1": "pending"}
+    shipped = ship_sweep(first, tmp_path / "shipped")
+    curve = (shipped / "len10-seed0" / "metrics.jsonl").read_bytes()
+    second = tmp_path / "session2"  # a later session without the first's run folders: seed 1
+    sweep(spec, out=second, serial=True, progress=False, seeds=[1])
+    merged = json.loads((ship_sweep(second, shipped) / "index.json").read_text())
+    status = {r["name"]: r["status"] for r in merged["runs"]}
+    assert status == {"len3-seed0": "pending", "len3-seed1": "finished", "len10-seed0": "finished",
+                      "len10-seed1": "finished"}
+    assert merged["seeds_run"] == [0, 1]
+    assert (shipped / "len10-seed0" / "metrics.jsonl").read_bytes() == curve  # kept, not lost
+    assert (shipped / "len3-seed1" / "metrics.jsonl").read_bytes() == (second / "len3-seed1" / "metrics.jsonl").read_bytes()
+    other = tmp_path / "other.yaml"
+    other.write_text(SPEC.format(steps=150).replace("name: tiny", "name: another"))
+    sweep(other, out=tmp_path / "o", serial=True, progress=False, seeds=[0], only=["len3"])
+    with pytest.raises(SweepError, match="holds the shipped sweep 'tiny'"):
+        ship_sweep(tmp_path / "o", shipped)

@@ -30,47 +30,13 @@ from scipy.spatial.transform import Rotation
 
 from hvc_core.io import read_json
 from hvc_core.mocap.clip import finite_difference_qvel
-from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip
+from hvc_core.tracking.env import EpisodeReference, TrackingEnv, loop_clip, root_heading, rotate_reference
 
 STEER_RANGE = 1.5
 DEFAULT_TRANSITIONS = Path(__file__).resolve().parent.parent / "data" / "transitions.json"
 CUT_WINDOW = 0.3  # share of a non-cyclic clip's frames within which it is entered / left
 SEAMS = ("hold", "crossfade")  # the graph's 'seam': fade out of the held last pose, or of the motion going on
 SEAM_TAIL = 40  # frames a segment is continued past its exit for a cross-fade (longer than any blend)
-
-
-def _yaw_rotation(yaw: np.ndarray) -> Rotation:
-    return Rotation.from_rotvec(np.outer(yaw, [0.0, 0.0, 1.0]))
-
-
-def _rotate_reference(d: dict, yaw: np.ndarray, origin: np.ndarray, new_origin: np.ndarray,
-                      yaw_rate: np.ndarray | None = None) -> dict:
-    """Rotate a reference segment about z by a per-frame yaw, re-integrating root positions
-    from the segment's own displacements so that the path bends with the heading."""
-    q = d["qpos"].copy()
-    rz = _yaw_rotation(yaw)
-    steps = np.diff(d["qpos"][:, :3], axis=0, prepend=d["qpos"][:1, :3])
-    steps[:, 2] = 0.0
-    rotated = rz.apply(steps)
-    xy = new_origin[:2] + np.cumsum(rotated, axis=0)[:, :2]
-    q[:, :2] = xy
-    q[:, 2] = d["qpos"][:, 2] - origin[2] + new_origin[2]
-    root = Rotation.from_quat(d["qpos"][:, [4, 5, 6, 3]])
-    new_root = rz * root
-    q[:, 3:7] = new_root.as_quat()[:, [3, 0, 1, 2]]
-    qvel = d["qvel"].copy()
-    qvel[:, :3] = rz.apply(d["qvel"][:, :3])
-    body_vel = rz.apply(d["body_vel"])
-    gyro = d["gyro"].copy()
-    if yaw_rate is not None:  # extra turning, seen in the root frame
-        gyro = gyro + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
-        qvel[:, 3:6] = d["qvel"][:, 3:6] + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
-    return {**d, "qpos": q, "qvel": qvel, "body_vel": body_vel, "gyro": gyro}
-
-
-def _heading(quat_wxyz: np.ndarray) -> float:
-    fwd = Rotation.from_quat(quat_wxyz[[1, 2, 3, 0]]).apply([0.0, 0.0, 1.0])
-    return float(np.arctan2(fwd[1], fwd[0]))
 
 
 class SteerableEnv(TrackingEnv):
@@ -98,7 +64,7 @@ class SteerableEnv(TrackingEnv):
         rate = u_frame * self.turn_rate_per_unit
         dt = 1.0 / self.clip.frame_rate
         yaw = np.concatenate([[0.0], np.cumsum(rate[:-1] * dt)])
-        d = _rotate_reference(d, yaw, d["qpos"][0, :3], d["qpos"][0, :3], yaw_rate=rate)
+        d = rotate_reference(d, yaw, d["qpos"][0, :3], d["qpos"][0, :3], yaw_rate=rate)
         return EpisodeReference(d["qpos"], d["qvel"], d["end_effectors"], d["gyro"], d["body_vel"], d["phase"],
                                 (u_frame / STEER_RANGE)[:, None])
 
@@ -283,9 +249,9 @@ class SwitchingEnv(TrackingEnv):
             d = loop_clip(clip, entry, steps + 1 + more)  # with its continuation past the exit
             d["blended"] = np.zeros(len(d["qpos"]), bool)
             if prev is not None:
-                dyaw = _heading(prev[-1, 3:7]) - _heading(d["qpos"][0, 3:7])
+                dyaw = root_heading(prev[-1, 3:7]) - root_heading(d["qpos"][0, 3:7])
                 target = np.r_[prev[-1, :2], d["qpos"][0, 2]]
-                d = _rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
+                d = rotate_reference(d, np.full(len(d["qpos"]), dyaw), d["qpos"][0, :3], target)
                 blend = self.seam_frames(prev[-2:], d["qpos"][:2])
                 d["qpos"] = blend_seam(prev[-2:], d["qpos"], blend, tail)
                 d["blended"][:blend] = True  # the blend and the frame before the seam change velocities

@@ -20,6 +20,7 @@ from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_c
                                      resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
+from hvc_core.skills.handover import HandoverConfig
 from hvc_core.skills.learner import LearnerConfig, TrackingLearner
 from hvc_core.skills.networks import GaussianPolicy
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
@@ -52,6 +53,7 @@ class SkillConfig:
     system: SystemConfig = SystemConfig()
     tracking: TrackingConfig = TrackingConfig()
     distill: DistillConfig = DistillConfig()  # switching controller: expert initialisation
+    handover: HandoverConfig = HandoverConfig()  # training episodes started from other skills' states
     # A policy checkpoint (shipped skill or run) whose actor starts this run in place of
     # pre-training/distillation; its env steps, episodes, wall time and learner steps carry on.
     init_from: str = ""
@@ -70,6 +72,8 @@ def config_from_dict(d: dict) -> SkillConfig:
     tr["reward"] = RewardConfig(**tr.get("reward", {}))
     d["tracking"] = TrackingConfig(**tr)
     d["distill"] = DistillConfig(**d.get("distill", {}))
+    h = dict(d.get("handover") or {})
+    d["handover"] = HandoverConfig(**{**h, "skills": tuple(h.get("skills", ()))})
     return SkillConfig(**d)
 
 
@@ -110,6 +114,9 @@ def make_env(cfg_dict: dict, split: str = "train", seed: int = 0):
     held = starts[starts % cfg.held_out_every == cfg.held_out_every // 2]
     if split != "all":
         env.start_frames = held if split == "eval" else np.setdiff1d(starts, held)
+    if split == "train" and cfg.handover.skills:
+        from hvc_core.skills.handover import HandoverStarts
+        env.handover = HandoverStarts(cfg.handover, seed=seed)
     return env
 
 

@@ -8,6 +8,11 @@ resampled to the control step, so reference frame k is the target after k contro
 
 At reset the env lays out the episode's reference as arrays (`EpisodeReference`); the
 steerable and switching controllers only change how that reference is built.
+
+Handover starts (optional, not the paper's): a share of the episodes begins in a state that
+another skill left the walker in (`handover`, e.g. `hvc_core.skills.handover.HandoverStarts`),
+with this clip's reference laid out from the walker's root position and heading at a random
+start time: what a cold switch into the clip (a control fragment) hands the policy.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import dataclasses
 
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from hvc_core.mocap.clip import Clip, ReferencePoser
 from hvc_core.sim.humanoid import CONTROL_TIMESTEP, floor_model
@@ -77,6 +83,48 @@ def loop_clip(clip: Clip, start: int, n_frames: int) -> dict[str, np.ndarray]:
             "body_vel": f["body_vel"][k], "phase": phase.astype(np.float64), "k": k}
 
 
+def root_heading(quat_wxyz: np.ndarray) -> float:
+    """Yaw of the root's forward axis (its local z, as the CMU humanoid faces)."""
+    fwd = Rotation.from_quat(np.asarray(quat_wxyz)[[1, 2, 3, 0]]).apply([0.0, 0.0, 1.0])
+    return float(np.arctan2(fwd[1], fwd[0]))
+
+
+def rotate_reference(d: dict, yaw: np.ndarray, origin: np.ndarray, new_origin: np.ndarray,
+                     yaw_rate: np.ndarray | None = None) -> dict:
+    """Rotate a reference segment (qpos, qvel, body_vel, gyro) about z by a per-frame yaw,
+    re-integrating root positions from the segment's own displacements so that the path
+    bends with the heading; it starts at `new_origin` (height: shifted by its z − origin's)."""
+    q = d["qpos"].copy()
+    rz = Rotation.from_rotvec(np.outer(yaw, [0.0, 0.0, 1.0]))
+    steps = np.diff(d["qpos"][:, :3], axis=0, prepend=d["qpos"][:1, :3])
+    steps[:, 2] = 0.0
+    rotated = rz.apply(steps)
+    xy = new_origin[:2] + np.cumsum(rotated, axis=0)[:, :2]
+    q[:, :2] = xy
+    q[:, 2] = d["qpos"][:, 2] - origin[2] + new_origin[2]
+    root = Rotation.from_quat(d["qpos"][:, [4, 5, 6, 3]])
+    new_root = rz * root
+    q[:, 3:7] = new_root.as_quat()[:, [3, 0, 1, 2]]
+    qvel = d["qvel"].copy()
+    qvel[:, :3] = rz.apply(d["qvel"][:, :3])
+    body_vel = rz.apply(d["body_vel"])
+    gyro = d["gyro"].copy()
+    if yaw_rate is not None:  # extra turning, seen in the root frame
+        gyro = gyro + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
+        qvel[:, 3:6] = d["qvel"][:, 3:6] + new_root.inv().apply(np.outer(yaw_rate, [0.0, 0.0, 1.0]))
+    return {**d, "qpos": q, "qvel": qvel, "body_vel": body_vel, "gyro": gyro}
+
+
+def anchored_reference(ref: EpisodeReference, position_xy: np.ndarray, heading: float) -> EpisodeReference:
+    """The reference moved and turned about z so that it starts at `position_xy` facing
+    `heading`, its heights, joint angles and egocentric features as they were."""
+    origin = ref.qpos[0, :3]
+    yaw = np.full(len(ref), heading - root_heading(ref.qpos[0, 3:7]))
+    d = rotate_reference({"qpos": ref.qpos, "qvel": ref.qvel, "body_vel": ref.body_vel, "gyro": ref.gyro}, yaw,
+                         origin, np.array([position_xy[0], position_xy[1], origin[2]]))
+    return dataclasses.replace(ref, qpos=d["qpos"], qvel=d["qvel"], body_vel=d["body_vel"])
+
+
 class TrackingEnv:
     """Tracks one reference clip with the position-controlled humanoid on a floor."""
 
@@ -99,6 +147,9 @@ class TrackingEnv:
         self._obs = np.empty(self.observation_size, np.float32)
         self.start_frames = np.arange(self.num_start_frames) if start_frames is None else np.asarray(start_frames)
         self._saved = None  # scratch MjData of `peek`
+        # Handover starts: an object with `fraction` and `sample(rng) -> (qpos, qvel) | None`
+        self.handover = None
+        self.handed_over = False  # whether this episode began as a handover
 
     # --- the episode's reference -----------------------------------------------------------
     @property
@@ -192,13 +243,30 @@ class TrackingEnv:
 
     def reset(self, start_frame: int | None = None) -> np.ndarray:
         """Start in the reference pose and velocity at a random (or given) reference time."""
+        self.handed_over = False
         if start_frame is None:
             start_frame = int(self.rng.choice(self.start_frames))
+            if self.handover is not None and self.rng.random() < self.handover.fraction:
+                state = self.handover.sample(self.rng)
+                if state is not None:  # None: the other skill fell before handing over
+                    return self.reset_into(state[0], state[1], start_frame)
         if not 0 <= start_frame < self.num_start_frames:
             raise ValueError(f"start_frame must be in [0, {self.num_start_frames}), got {start_frame}")
         self.frame = self.start_frame = start_frame
         self.ref = self.episode_reference(start_frame)
         self.sim.set_state(self.ref.qpos[0], self.ref.qvel[0])
+        return self.observation()
+
+    def reset_into(self, qpos: np.ndarray, qvel: np.ndarray, start_frame: int) -> np.ndarray:
+        """Start from a state the walker is already in (another skill's), tracking this clip
+        from `start_frame` with its reference placed at the walker's root position and
+        heading: a cold switch into the clip at that time."""
+        if not 0 <= start_frame < self.num_start_frames:
+            raise ValueError(f"start_frame must be in [0, {self.num_start_frames}), got {start_frame}")
+        self.frame = self.start_frame = start_frame
+        self.ref = anchored_reference(self.episode_reference(start_frame), qpos[:2], root_heading(qpos[3:7]))
+        self.sim.set_state(qpos, qvel)
+        self.handed_over = True
         return self.observation()
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None, frame: int = 0) -> np.ndarray:
