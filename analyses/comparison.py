@@ -58,6 +58,26 @@ def final_scores(groups: dict[str, list[Path]], metric: str = "episode_return", 
     return out
 
 
+def run_rows(sweep: str | Path, metric: str = "episode_return", last: int = 3) -> list[dict]:
+    """One row per run of a sweep that has a metric log: its label, seed and status (from the
+    index), env and learner steps and wall time reached, the final performance as
+    `final_scores` reads it, and the last logged window's episode length and task measure."""
+    sweep = Path(sweep)
+    index = json.loads((sweep / "index.json").read_text())
+    rows = []
+    for r in index["runs"]:
+        m = [row for row in read_metrics(sweep / r["folder"] / "metrics.jsonl") if row.get(metric) is not None]
+        if not m:
+            continue
+        result = r.get("result") or {}
+        rows.append({"run": r["name"], "group": r["label"], "seed": r["seed"], "status": r["status"],
+                     "env_steps": int(m[-1]["env_steps"]), "learner_steps": int(m[-1]["learner_steps"]),
+                     "wall_seconds": result.get("wall_seconds"),
+                     "final": float(np.mean([row[metric] for row in m[-last:]])),
+                     "last_episode_length": m[-1].get("episode_length"), "last_task_measure": m[-1].get("task_measure")})
+    return rows
+
+
 def _bootstrap(scores: np.ndarray, seed: int):
     """rliable's stratified bootstrap over runs, built on arch ≥ 8 (which names its random
     generator `seed`; rliable 1.2 still passes it as `random_state`)."""

@@ -225,7 +225,7 @@ SWEEP_ANALYSES = ("ablations", "comparison")
 def _sweep_analysis(name: str, folders: list[str], out: Path | None) -> dict:
     """Curves (mean ± s.e. over seeds, against learner and env steps) and final IQMs with
     bootstrap CIs of each sweep folder."""
-    from analyses.comparison import curves, final_scores, iqm_table, sweep_groups
+    from analyses.comparison import curves, final_scores, iqm_table, run_rows, sweep_groups
     res = {}
     for f in map(Path, folders):
         if not (f / "index.json").is_file():
@@ -234,7 +234,7 @@ def _sweep_analysis(name: str, folders: list[str], out: Path | None) -> dict:
         res[f.name] = {"groups": {k: [p.name for p in v] for k, v in g.items()},
                        "curves_learner_steps": curves(g, "episode_return", "learner_steps").to_dict("records"),
                        "curves_env_steps": curves(g, "episode_return", "env_steps").to_dict("records"),
-                       "final_iqm": iqm_table(final_scores(g)).to_dict("records")}
+                       "final_iqm": iqm_table(final_scores(g)).to_dict("records"), "runs": run_rows(f)}
         if out is not None:
             from analyses.report import grouped_curves_figure
             for x in ("learner_steps", "env_steps"):

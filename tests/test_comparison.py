@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from analyses.comparison import curves, final_scores, iqm_table, sweep_groups
+from analyses.comparison import curves, final_scores, iqm_table, run_rows, sweep_groups
 
 
 def _fake_sweep(root, finals):
@@ -45,3 +45,16 @@ def test_iqm_with_bootstrap_ci(tmp_path):
     again = iqm_table(s, reps=500)
     assert again.equals(t)  # seeded
     assert t[t.group == "b"].iloc[0][["iqm", "ci95_low", "ci95_high"]].tolist() == [5.0, 5.0, 5.0]
+
+
+def test_run_rows_read_each_runs_end(tmp_path):
+    _fake_sweep(tmp_path, {"a": [1.0, 2.0], "b": [10.0]})
+    idx = json.loads((tmp_path / "index.json").read_text())
+    idx["runs"][0]["result"] = {"wall_seconds": 61.5}
+    idx["runs"].append({"name": "b-seed1", "folder": "b-seed1", "label": "b", "seed": 1, "status": "pending"})
+    (tmp_path / "index.json").write_text(json.dumps(idx))
+    rows = {r["run"]: r for r in run_rows(tmp_path, last=2)}
+    assert sorted(rows) == ["a-seed0", "a-seed1", "b-seed0"]  # the pending run has no log
+    a1 = rows["a-seed1"]  # returns 0, 1, 2 over learner steps 0, 500, 1000: the last two average 1.5
+    assert a1["final"] == 1.5 and a1["env_steps"] == 250 and a1["learner_steps"] == 1000 and a1["group"] == "a"
+    assert rows["a-seed0"]["wall_seconds"] == 61.5 and a1["wall_seconds"] is None
