@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 from pathlib import Path
 
 import yaml
@@ -115,6 +116,44 @@ def run_status(folder: Path, steps: int) -> str:
     return "finished" if done >= steps else "started"
 
 
+def share_runs(spec: dict, root: Path, other: str | Path, chosen: set[int], only: list[str] | None) -> list[str]:
+    """Copy into `root` the finished runs of another sweep (a run or shipped folder) whose saved
+    config is exactly the one a run of this spec would be trained with (the same fragment
+    library by sha256): e.g. fragment_count's dup1 is fragment_length's len3. Each shared
+    run keeps its metric log and config, and its index entry says where it came from
+    (`shared_from`); a later sweep treats it as finished. Returns the runs shared."""
+    import shutil
+    from hvc_core.highlevel.trainer import saved_config
+    other = Path(other)
+    index = read_json(other / "index.json", "sweep index")
+    finished = {}
+    for r in index["runs"]:
+        cfg_path = other / r["folder"] / "config.json"
+        if r["status"] == "finished" and cfg_path.is_file() and (other / r["folder"] / "metrics.jsonl").is_file():
+            finished[json.dumps(read_json(cfg_path, "run config"), sort_keys=True)] = r
+    shared = []
+    for run in expand(spec):
+        if run.seed not in chosen or (only is not None and run.label not in only):
+            continue
+        if run_status(root / run.name, spec["steps"]) != "pending" or (root / run.name / "metrics.jsonl").exists():
+            continue
+        match = finished.get(json.dumps(saved_config(run_config(spec, run)), sort_keys=True))
+        if match is None:
+            continue
+        (root / run.name).mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "metrics.jsonl"):
+            shutil.copyfile(other / match["folder"] / name, root / run.name / name)
+        write_json_atomic(root / run.name / "shared.json", {"shared_from": f"{index['name']}/{match['name']}",
+                                                            "result": match.get("result")})
+        shared.append(run.name)
+    return shared
+
+
+def _shared(folder: Path) -> dict | None:
+    p = folder / "shared.json"
+    return read_json(p, "shared-run note") if p.is_file() and (folder / "metrics.jsonl").is_file() else None
+
+
 def _train_one(spec: dict, run: SweepRun, folder: str) -> dict:
     """One run to its end (resumed if it has checkpoints), serial inside its own process."""
     import torch
@@ -182,7 +221,8 @@ def ship_sweep(root: str | Path, dest: str | Path) -> Path:
 
 def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | None = None,
           ray_address: str | None = None, serial: bool = False, progress: bool = True,
-          seeds: list[int] | None = None, steps: int | None = None, only: list[str] | None = None) -> dict:
+          seeds: list[int] | None = None, steps: int | None = None, only: list[str] | None = None,
+          share_from: str | Path | None = None) -> dict:
     """Run (or continue) a sweep (optionally only some of its seeds, only the grid points of
     some labels, or another budget, see `override`); returns its index, which lists every
     run of the spec with its status."""
@@ -196,12 +236,20 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | 
         unknown = [x for x in only if x not in labels]
         if unknown:
             raise SweepError(f"labels {unknown} are not in the sweep's grid (its labels: {', '.join(labels)})")
+    if share_from is not None:
+        share_runs(spec, root, share_from, chosen, only)
     index_path = root / "index.json"
     index = {"name": spec["name"], "spec": spec, "seeds_run": sorted(chosen), "runs": []}
     for r in runs:
         folder = root / r.name
-        index["runs"].append({"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
-                              "params": r.params, "status": run_status(folder, spec["steps"])})
+        entry = {"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
+                 "params": r.params, "status": run_status(folder, spec["steps"])}
+        note = _shared(folder) if entry["status"] == "pending" else None
+        if note is not None:  # another sweep's run of the same config: finished, not retrained
+            entry.update(status="finished", shared_from=note["shared_from"])
+            if note.get("result"):
+                entry["result"] = note["result"]
+        index["runs"].append(entry)
     write_json_atomic(index_path, index)
     todo = [(i, r) for i, r in enumerate(runs) if index["runs"][i]["status"] != "finished" and r.seed in chosen
             and (only is None or r.label in only)]

@@ -116,6 +116,9 @@ def add_parsers(sub, CliError) -> None:
     sw.add_argument("--serial", action="store_true", help="one run after another in this process")
     sw.add_argument("--seeds", default=None, help="comma-separated subset of the spec's seeds, e.g. 0")
     sw.add_argument("--steps", type=int, default=None, help="env steps per run instead of the spec's")
+    sw.add_argument("--share-from", default=None, help="another sweep folder (run or shipped) whose finished runs "
+                    "of exactly the same config are taken over instead of trained again (e.g. "
+                    "hvc_core/data/sweeps/fragment_length for fragment_count's dup1)")
     sw.add_argument("--only", default=None, help="comma-separated subset of the grid's labels, e.g. dup2,dup4 "
                                                  "(the index still lists every run)")
     sw.add_argument("--ship", default=None, help="afterwards copy index, configs and metric logs here "
@@ -175,7 +178,8 @@ def make_sweep(CliError):
         try:
             only = [x for x in args.only.split(",") if x] if args.only else None
             index = sweep(args.spec, out=args.out, parallel=args.actors, ray_address=args.ray_address,
-                          serial=args.serial, progress=not args.json, seeds=seeds, steps=args.steps, only=only)
+                          serial=args.serial, progress=not args.json, seeds=seeds, steps=args.steps, only=only,
+                          share_from=args.share_from)
         except SweepError as e:
             raise CliError(str(e)) from None
         if args.ship:

@@ -124,3 +124,27 @@ def test_only_some_labels_and_shipping_merges_into_an_earlier_shipped_form(tmp_p
     sweep(other, out=tmp_path / "o", serial=True, progress=False, seeds=[0], only=["len3"])
     with pytest.raises(SweepError, match="holds the shipped sweep 'tiny'"):
         ship_sweep(tmp_path / "o", shipped)
+
+
+def test_a_run_of_the_same_config_is_shared_from_another_sweep_not_retrained(tmp_path):
+    from analyses.sweep import share_runs
+    a = tmp_path / "a.yaml"
+    a.write_text(SPEC.format(steps=150))
+    sweep(a, out=tmp_path / "A", serial=True, progress=False, seeds=[0], only=["len3"])
+    b = tmp_path / "b.yaml"  # another sweep whose dup1 point is the same run as a's len3
+    b.write_text(SPEC.format(steps=150).replace("name: tiny", "name: count").replace(
+        "core_len10.json: len10", "core_len3_dup2.json: dup2").replace(
+        "core_len10.json]", "core_len3_dup2.json]").replace("core_len3.json: len3", "core_len3.json: dup1"))
+    index = sweep(b, out=tmp_path / "B", serial=True, progress=False, seeds=[0], only=["dup1"], share_from=tmp_path / "A")
+    entry = {r["name"]: r for r in index["runs"]}["dup1-seed0"]
+    assert entry["status"] == "finished" and entry["shared_from"] == "tiny/len3-seed0"
+    assert not (tmp_path / "B" / "dup1-seed0" / "checkpoints").exists()  # taken over, not trained
+    assert ((tmp_path / "B" / "dup1-seed0" / "metrics.jsonl").read_bytes()
+            == (tmp_path / "A" / "len3-seed0" / "metrics.jsonl").read_bytes())
+    again = sweep(b, out=tmp_path / "B", serial=True, progress=False, seeds=[0], only=["dup1"])
+    assert {r["name"]: r for r in again["runs"]}["dup1-seed0"]["status"] == "finished"  # stays shared
+    shipped = json.loads((ship_sweep(tmp_path / "B", tmp_path / "shipped") / "index.json").read_text())
+    assert {r["name"]: r.get("shared_from") for r in shipped["runs"]}["dup1-seed0"] == "tiny/len3-seed0"
+    c = tmp_path / "c.yaml"  # a different learning rate is a different run: nothing shared
+    c.write_text(SPEC.format(steps=150).replace("min_replay: 4}", "min_replay: 4, lr: 0.003}"))
+    assert share_runs(load_spec(c), tmp_path / "C", tmp_path / "A", {0}, None) == []

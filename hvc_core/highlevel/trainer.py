@@ -139,19 +139,31 @@ def replay_spec(sample: dict) -> dict:
     return {k: (np.asarray(v).shape, np.asarray(v).dtype) for k, v in sample.items()}
 
 
+def with_library(cfg: HLConfig) -> HLConfig:
+    """The config as a run saves it: for the fragment heads the library's path (the default
+    named) and sha256 filled in."""
+    if cfg.controller not in ("fragments", "query"):
+        return cfg
+    from hvc_core.highlevel.controllers import DEFAULT_FRAGMENTS, resolve_data_path
+    frag = resolve_data_path(cfg.fragments or DEFAULT_FRAGMENTS)
+    if not frag.is_file():
+        raise FileNotFoundError(f"--fragments {cfg.fragments}: no such fragment library")
+    return HLConfig(**{**config_to_dict(cfg), "value_hidden": tuple(cfg.value_hidden),
+                       "encoder_channels": tuple(cfg.encoder_channels),
+                       "fragments": cfg.fragments or str(DEFAULT_FRAGMENTS.relative_to(DEFAULT_FRAGMENTS.parents[2])),
+                       "fragments_sha256": file_sha256(frag)})
+
+
+def saved_config(cfg: HLConfig) -> dict:
+    """What a run with this config writes as its `config.json`."""
+    return {"kind": KIND, **config_to_dict(with_library(cfg))}
+
+
 class HLTrainer:
     def __init__(self, cfg: HLConfig, run_dir: str | Path, resume: bool = False, serial: bool = False,
                  ray_address: str | None = None, progress: bool = True):
         self.run_dir, self.progress = Path(run_dir), progress
-        if cfg.controller in ("fragments", "query"):
-            from hvc_core.highlevel.controllers import DEFAULT_FRAGMENTS, resolve_data_path
-            frag = resolve_data_path(cfg.fragments or DEFAULT_FRAGMENTS)
-            if not frag.is_file():
-                raise FileNotFoundError(f"--fragments {cfg.fragments}: no such fragment library")
-            cfg = HLConfig(**{**config_to_dict(cfg), "value_hidden": tuple(cfg.value_hidden),
-                              "encoder_channels": tuple(cfg.encoder_channels),
-                              "fragments": cfg.fragments or str(DEFAULT_FRAGMENTS.relative_to(DEFAULT_FRAGMENTS.parents[2])),
-                              "fragments_sha256": file_sha256(frag)})
+        cfg = with_library(cfg)
         existing = latest_checkpoint(self.run_dir) if resume else None
         ck_dir = self.run_dir / "checkpoints"
         if not resume and ck_dir.exists() and any(ck_dir.iterdir()):
