@@ -70,7 +70,7 @@ def run_rows(sweep: str | Path, metric: str = "episode_return", last: int = 3) -
         if not m:
             continue
         result = r.get("result") or {}
-        rows.append({"run": r["name"], "group": r["label"], "seed": r["seed"], "status": r["status"],
+        rows.append({"run": r["name"], "group": r["label"], "seed": r.get("seed"), "status": r.get("status"),
                      "env_steps": int(m[-1]["env_steps"]), "learner_steps": int(m[-1]["learner_steps"]),
                      "wall_seconds": result.get("wall_seconds"),
                      "final": float(np.mean([row[metric] for row in m[-last:]])),
