@@ -149,6 +149,15 @@ def share_runs(spec: dict, root: Path, other: str | Path, chosen: set[int], only
     return shared
 
 
+def _finished_result(folder: Path) -> dict:
+    """What `_train_one` returned for a finished run, read back from its last checkpoint."""
+    from hvc_core.runs.checkpoint import latest_checkpoint, read_counters
+    path, data = latest_checkpoint(folder)
+    c = read_counters(data["counters"])
+    return {"checkpoint": str(path), **{k: c[k] for k in ("env_steps", "episodes", "learner_steps", "updates",
+                                                          "wall_seconds") if k in c}}
+
+
 def _shared(folder: Path) -> dict | None:
     p = folder / "shared.json"
     return read_json(p, "shared-run note") if p.is_file() and (folder / "metrics.jsonl").is_file() else None
@@ -244,6 +253,8 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | 
         folder = root / r.name
         entry = {"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
                  "params": r.params, "status": run_status(folder, spec["steps"])}
+        if entry["status"] == "finished":  # rerun of a finished run: its result as its last checkpoint says
+            entry["result"] = _finished_result(folder)
         note = _shared(folder) if entry["status"] == "pending" else None
         if note is not None:  # another sweep's run of the same config: finished, not retrained
             entry.update(status="finished", shared_from=note["shared_from"])

@@ -59,8 +59,10 @@ def test_rerun_skips_finished_and_resumes_unfinished(tmp_path):
     cfg = json.loads((out / "len10-seed1" / "config.json").read_text())
     assert cfg["fragments"].endswith("core_len10.json") and cfg["seed"] == 1 and cfg["steps"] == 200
     mtimes = {r["name"]: (out / r["name"] / "metrics.jsonl").stat().st_mtime_ns for r in index["runs"]}
+    wall = {r["name"]: r["result"]["wall_seconds"] for r in index["runs"]}
     again = sweep(spec, out=out, serial=True, progress=False)  # nothing to do
     assert all((out / n / "metrics.jsonl").stat().st_mtime_ns == t for n, t in mtimes.items())
+    assert {r["name"]: r["result"]["wall_seconds"] for r in again["runs"]} == pytest.approx(wall, rel=1e-6)  # kept
     assert [r["status"] for r in again["runs"]] == ["finished"] * 4
     spec.write_text(SPEC.format(steps=400))  # a bigger budget: every run is resumed, not restarted
     assert run_status(out / "len3-seed0", 400) == "started"
