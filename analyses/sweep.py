@@ -248,13 +248,14 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, parallel: int | 
     if share_from is not None:
         share_runs(spec, root, share_from, chosen, only)
     index_path = root / "index.json"
+    before = {r["name"]: r for r in read_json(index_path, "sweep index")["runs"]} if index_path.is_file() else {}
     index = {"name": spec["name"], "spec": spec, "seeds_run": sorted(chosen), "runs": []}
     for r in runs:
         folder = root / r.name
         entry = {"name": r.name, "folder": r.name, "label": r.label, "seed": r.seed,
                  "params": r.params, "status": run_status(folder, spec["steps"])}
-        if entry["status"] == "finished":  # rerun of a finished run: its result as its last checkpoint says
-            entry["result"] = _finished_result(folder)
+        if entry["status"] == "finished":  # rerun of a finished run: its recorded result, else its checkpoint's
+            entry["result"] = before.get(r.name, {}).get("result") or _finished_result(folder)
         note = _shared(folder) if entry["status"] == "pending" else None
         if note is not None:  # another sweep's run of the same config: finished, not retrained
             entry.update(status="finished", shared_from=note["shared_from"])
