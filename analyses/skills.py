@@ -33,7 +33,7 @@ def rollout(checkpoint: str | Path, start_frame: int = 0, max_steps: int = 200, 
     """Run the skill's policy (mean action) from a reference start; render the physics and
     the kinematic reference side by side; log the energy terms per step."""
     from hvc_core.sim.render import tracking_camera
-    from hvc_core.skills.tracker import load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
 
     policy, cfg = load_policy(checkpoint)
     env = make_env(cfg, "all")

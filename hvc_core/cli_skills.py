@@ -28,7 +28,7 @@ def train_config(args):
     so a bare `--resume` continues the run it was, not one with the default budget."""
     import dataclasses
 
-    from hvc_core.skills.tracker import CONTROLLERS, SkillConfig
+    from hvc_core.skills.build import CONTROLLERS, SkillConfig
 
     if args.controller not in CONTROLLERS:
         raise CliError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
@@ -142,7 +142,8 @@ def cmd_refine_ll(args) -> int:
 
 def cmd_eval_ll(args) -> int:
     from hvc_core.runs.checkpoint import CheckpointError, resolve_checkpoint
-    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
+    from hvc_core.skills.evaluation import evaluate
     from hvc_core.skills.zoo import ZOO_DIR, zoo_entries
     import torch
     torch.set_num_threads(1)  # one small forward pass per step: more threads only contend for the cores
@@ -180,7 +181,8 @@ def cmd_eval_ll(args) -> int:
             raise CliError("--sampled: the search picks one action per step; drive with the policy's own "
                            "Gaussian without --search-iterations")
         if args.search_iterations:
-            from hvc_core.skills.refine import OneStepSearch, RefineConfig, SearchDriver
+            from hvc_core.skills.labelling import OneStepSearch, SearchDriver
+            from hvc_core.skills.refine import RefineConfig
             policy = SearchDriver(OneStepSearch(env, policy, RefineConfig(search_iterations=args.search_iterations,
                                                                           objective=args.search_objective,
                                                                           horizon=args.search_horizon)))

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from hvc_core.skills.learner import LearnerConfig
-from hvc_core.skills.tracker import SkillConfig, SkillTrainer
+from hvc_core.skills.build import SkillConfig
+from hvc_core.skills.tracker import SkillTrainer
 from hvc_core.training.system import SystemConfig
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ from hvc_core.cli import main
 from hvc_core.skills.controllers import (DEFAULT_TRANSITIONS, SwitchingEnv, gait_pose, load_transitions,
                                          transition_cut)
 from hvc_core.skills.cuts import CutSearchConfig, LeadIn, SwitchTrial, graph_with_measured_cuts, measure_cut, start_frames
-from hvc_core.skills.tracker import load_policy
+from hvc_core.skills.build import load_policy
 from hvc_core.skills.zoo import ZOO_DIR
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
 

@@ -4,7 +4,6 @@ import json
 import shutil
 
 import h5py
-import numpy as np
 import pytest
 
 from hvc_core.cli import main
@@ -80,7 +79,7 @@ TASK_LIBRARIES = {  # the paper's Table 2 and the behaviour ablation, as shipped
 def test_the_shipped_task_libraries_cut_their_zoo_skills(path):
     """Each task library holds its skills, in order, each cut from the shipped zoo skill of
     that name along the clip that skill tracks, in 3-step fragments from frame 0."""
-    from hvc_core.skills.tracker import load_policy
+    from hvc_core.skills.build import load_policy
     lib = load_fragments(path)
     assert [s["skill"] for s in lib["skills"]] == TASK_LIBRARIES[path]
     assert lib["length"] == 3 and lib["duplicate"] == 1

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from hvc_core.skills.handover import HandoverConfig, HandoverStarts
-from hvc_core.skills.tracker import SkillConfig, config_from_dict, config_to_dict, make_env
+from hvc_core.skills.build import SkillConfig, config_from_dict, config_to_dict, make_env
 from hvc_core.tracking.env import TrackingEnv, root_heading
 from hvc_core.tracking.reward import tracking_reward
 

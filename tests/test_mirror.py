@@ -229,7 +229,8 @@ def test_mirrored_policy_baked_equals_wrapper(maps):
 def _evaluate_mirror(skill, library, tmp_path, maps):
     from hvc_core.runs.checkpoint import load_checkpoint
     from hvc_core.skills.mirrored import MirroredPolicy, save_mirrored_skill
-    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
+    from hvc_core.skills.evaluation import evaluate
     src = ZOO_DIR / f"{skill}.pt"
     out = save_mirrored_skill(src, tmp_path / f"{skill}_mirror.pt", library, maps)
     data = load_checkpoint(out)

@@ -7,8 +7,9 @@ import torch
 
 from hvc_core.cli import main
 from hvc_core.skills.networks import GaussianPolicy
-from hvc_core.skills.refine import OneStepSearch, RefineConfig, regress
-from hvc_core.skills.tracker import load_policy, make_env
+from hvc_core.skills.labelling import OneStepSearch
+from hvc_core.skills.refine import RefineConfig, regress
+from hvc_core.skills.build import load_policy, make_env
 from hvc_core.skills.zoo import ZOO_DIR
 
 STAND = ZOO_DIR / "stand.pt"
@@ -147,13 +148,13 @@ def test_eval_ll_with_the_search_driving_scores_above_the_policy(capsys):
 
 
 def test_eval_ll_passes_the_search_options_to_the_search(monkeypatch, capsys):
-    from hvc_core.skills import refine
+    from hvc_core.skills import labelling
     searches = []
 
     def record(search):  # the search as built by eval-ll; the policy itself drives (fast)
         searches.append(search)
         return search.policy
-    monkeypatch.setattr(refine, "SearchDriver", record)
+    monkeypatch.setattr(labelling, "SearchDriver", record)
     assert main(["eval-ll", str(STAND), "--episodes", "1", "--search-iterations", "3", "--search-horizon", "2",
                  "--search-objective", "heading_increment", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["episodes"] == 1
@@ -162,7 +163,7 @@ def test_eval_ll_passes_the_search_options_to_the_search(monkeypatch, capsys):
 
 
 def test_split_steps_shares_out_the_remainder_first():
-    from hvc_core.skills.refine import split_steps
+    from hvc_core.skills.labelling import split_steps
     assert split_steps(7, 3) == [3, 2, 2]
     assert split_steps(800, 1) == [800]
     assert split_steps(2, 4) == [1, 1, 0, 0]
@@ -171,7 +172,7 @@ def test_split_steps_shares_out_the_remainder_first():
 def test_labellers_on_ray_label_the_same_states_as_in_process():
     """Two labellers as real Ray actors and the same two in process: same seeds, same states,
     same labels, in labeller order; each labeller's states are its own (not copies)."""
-    from hvc_core.skills.refine import LabellerPool
+    from hvc_core.skills.labelling import LabellerPool
     policy, cfg = load_policy(STAND)
     src = torch.load(STAND, weights_only=True)
     rcfg = RefineConfig(search_iterations=1, actors=2, seed=4)

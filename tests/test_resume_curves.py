@@ -1,14 +1,10 @@
 """A run killed between two checkpoints and resumed draws one curve: the rows written past the
 checkpoint are dropped from metrics.jsonl and eval.jsonl and purged from TensorBoard."""
-import json
-import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
-
-import pytest
 
 from hvc_core.runs.checkpoint import latest_checkpoint, list_checkpoints
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, ResumePoint, read_metrics, resume_point

@@ -10,7 +10,8 @@ import torch
 from hvc_core.cli import main
 from hvc_core.skills.controllers import STEER_RANGE, SteerableEnv, SwitchingEnv, load_transitions, DEFAULT_TRANSITIONS
 from hvc_core.skills.learner import LearnerConfig
-from hvc_core.skills.tracker import SkillConfig, SkillTrainer
+from hvc_core.skills.build import SkillConfig
+from hvc_core.skills.tracker import SkillTrainer
 from hvc_core.skills.zoo import ZOO_DIR
 from hvc_core.tracking.env import TrackingConfig, TrackingEnv
 from hvc_core.tracking.reward import tracking_reward
@@ -175,7 +176,7 @@ def test_fragments_build_and_list(skill_runs, tmp_path, capsys):
 
 def test_fragment_start_key_is_the_reference_pose(skill_runs):
     from hvc_core.skills.fragments import build_fragments
-    from hvc_core.skills.tracker import load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
     from hvc_core.runs.checkpoint import resolve_checkpoint
     lib = build_fragments([skill_runs / "09_04"], length=3)
     _, cfg = load_policy(resolve_checkpoint(skill_runs / "09_04"))
@@ -197,7 +198,7 @@ def test_eval_ll_json(skill_runs, capsys):
     # turning the walker onto the reference's heading can only remove error
     assert res["mean_reward"] <= res["mean_reward_heading_aligned"] <= 1.0
     from hvc_core.runs.checkpoint import resolve_checkpoint
-    from hvc_core.skills.tracker import load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
     cfg = load_policy(resolve_checkpoint(skill_runs / "09_04"))[1]
     held_out, every = list(make_env(cfg, "eval").start_frames), list(make_env(cfg, "all").start_frames)
     assert set(res["start_frames"]) <= set(held_out) and len(res["start_frames"]) == 2
@@ -387,7 +388,7 @@ def test_trainer_distills_from_the_zoo_and_counts_its_steps(tmp_path):
 
 
 def test_switching_evaluation_says_where_it_falls(shipped_library):
-    from hvc_core.skills.tracker import evaluate
+    from hvc_core.skills.evaluation import evaluate
     graph = load_transitions(DEFAULT_TRANSITIONS)
     env = SwitchingEnv(shipped_library, graph, TrackingConfig(), seed=1)
     env.start_frames = env.start_frames[::9]
@@ -406,7 +407,7 @@ def test_switching_evaluation_says_where_it_falls(shipped_library):
 
 
 def test_evaluation_splits_joint_velocity_error_by_body_part(shipped_library):
-    from hvc_core.skills.tracker import evaluate
+    from hvc_core.skills.evaluation import evaluate
     from hvc_core.tracking.env import TrackingEnv
     env = TrackingEnv(shipped_library["09_04"], TrackingConfig())
     parts = env.humanoid.joint_parts()
@@ -445,7 +446,8 @@ def test_eval_ll_on_another_transition_graph(tmp_path, capsys):
 def test_evaluation_reports_joint_speeds_of_walker_and_reference():
     """The reference's joint speed is the looped clip's own at the frames stepped to; E_qvel
     bounds the gap."""
-    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
+    from hvc_core.skills.evaluation import evaluate
     policy, cfg = load_policy("hvc_core/data/skills/run.pt")
     env = make_env(cfg, "eval")
     env.start_frames = env.start_frames[:1]  # a held-out start, where the shipped run tracks to the end

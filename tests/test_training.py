@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +14,8 @@ import torch
 
 from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint
 from hvc_core.skills.learner import LearnerConfig
-from hvc_core.skills.tracker import SkillConfig, SkillTrainer, load_policy
+from hvc_core.skills.build import SkillConfig, load_policy
+from hvc_core.skills.tracker import SkillTrainer
 from hvc_core.training.system import SystemConfig
 
 SMALL = dict(steps=600, eval_every=300, checkpoint_every=300, log_every=100, eval_episodes=2,
@@ -94,7 +94,7 @@ def test_bare_resume_keeps_the_runs_budget_and_schedule(tmp_path):
     and intervals; given again, they change (the resumable keys)."""
     from hvc_core.cli import build_parser
     from hvc_core.cli_skills import DEFAULT_TRAIN_STEPS, train_config
-    from hvc_core.skills.tracker import config_to_dict
+    from hvc_core.skills.build import config_to_dict
 
     run = tmp_path / "run"
     run.mkdir()
@@ -150,7 +150,6 @@ def test_training_through_local_ray(tmp_path):
     try:
         assert tr.system.mode == "ray"
         pulls = 0
-        versions = set()
         while tr.system.env_steps < 800:
             out = tr.system.iterate()
             pulls = max(pulls, out["actor_pulls"])

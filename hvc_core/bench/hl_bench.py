@@ -16,7 +16,7 @@ import torch
 from hvc_core.highlevel.actor import build_agent, build_env
 from hvc_core.highlevel.config import config_to_dict, preset_config
 from hvc_core.highlevel.learner import HLLearner
-from hvc_core.highlevel.trainer import _RayPool, replay_spec
+from hvc_core.highlevel.trainer import ray_pool, replay_spec
 from hvc_core.rl.replay import TrajectoryReplay
 
 ROWS = (("go_to_target", "fragments"), ("walls", "fragments"))
@@ -28,7 +28,7 @@ def _measure(cfg, actors: int, seconds: float, warmup: float) -> dict:
     agent = build_agent(cfg, env, dec, cfg.seed)
     env.close()
     learner = HLLearner(agent, cfg)
-    pool = _RayPool(cfg_dict, actors, cfg.seed, None)
+    pool = ray_pool(cfg_dict, actors, cfg.seed, None)
     pool.publish(0, {k: v.detach().clone() for k, v in agent.state_dict().items()})
     replay, steps, updates = None, 0, 0
     t_start, t0 = time.perf_counter(), None

@@ -6,9 +6,10 @@ import time
 
 import torch
 
-from hvc_core.skills.refine import LabellerPool, RefineConfig, regress
+from hvc_core.skills.labelling import LabellerPool
+from hvc_core.skills.refine import RefineConfig, regress
 from hvc_core.runs.checkpoint import load_checkpoint
-from hvc_core.skills.tracker import policy_from_checkpoint
+from hvc_core.skills.build import policy_from_checkpoint
 from hvc_core.skills.zoo import ZOO_DIR
 
 

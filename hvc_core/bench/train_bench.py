@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 
 from hvc_core.skills.learner import TrackingLearner
-from hvc_core.skills.tracker import SkillConfig, _PolicyFactory, config_to_dict, make_env
+from hvc_core.skills.build import SkillConfig, _PolicyFactory, config_to_dict, make_env
 from hvc_core.training.actor import Actor, VariableSource
 from hvc_core.training.system import ActorLearnerSystem, SystemConfig
 
@@ -43,7 +42,6 @@ def bench_train(clip: str = "09_04", actor_trajectories: int = 60, learner_updat
 
     def ray_throughput(n_actors: int) -> float:
         """Env steps/s of n Ray actors collecting concurrently (learner idle)."""
-        import ray
         from hvc_core.training.system import RayPool
         pool = RayPool(n_actors, lambda i: (make_env, (cd, "train"), _PolicyFactory(cd), cfg.learner.unroll, i + 1),
                        {"pull_every": 10, "gamma": cfg.learner.gamma}, None)

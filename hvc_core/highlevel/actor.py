@@ -133,7 +133,7 @@ class HLActor:
 
     # --- unrolls ----------------------------------------------------------------------------
     def _unroll(self) -> tuple[dict, list]:
-        T, cfg = self.cfg.unroll, self.cfg
+        T = self.cfg.unroll
         recs, episodes = [], []
         first = self._carry if self._carry is not None else next(self._steps)
         while first.get("final"):

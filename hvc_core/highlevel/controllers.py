@@ -138,7 +138,7 @@ class _Skill:
     the control rate (for the time input)."""
 
     def __init__(self, checkpoint: Path):
-        from hvc_core.skills.tracker import load_policy, make_env
+        from hvc_core.skills.build import load_policy, make_env
         from hvc_core.skills.networks import NumpyPolicyMean
         self.torch_policy, self.config = load_policy(checkpoint)
         self.policy = NumpyPolicyMean(self.torch_policy)
@@ -199,7 +199,7 @@ class SwitchingController(DecisionEnv):
 
     def __init__(self, env: TaskEnv, checkpoint: str | Path | None = None, start_behaviour: str | None = None):
         super().__init__(env)
-        from hvc_core.skills.tracker import load_policy, make_env
+        from hvc_core.skills.build import load_policy, make_env
         if env.body.name != "humanoid":
             raise ValueError(f"controller 'switching' drives the humanoid, not the {env.body.name!r} body")
         self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "switching.pt")
@@ -263,7 +263,7 @@ class SteerableController(DecisionEnv):
 
     def __init__(self, env: TaskEnv, checkpoint: str | Path | None = None):
         super().__init__(env)
-        from hvc_core.skills.tracker import load_policy, make_env
+        from hvc_core.skills.build import load_policy, make_env
         if env.body.name != "humanoid":
             raise ValueError(f"controller 'steerable' drives the humanoid, not the {env.body.name!r} body")
         self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "steerable.pt")

@@ -11,9 +11,6 @@ used, throughput. Checkpoints hold agent, target, optimiser, counters and the re
 """
 from __future__ import annotations
 
-import contextlib
-import signal
-import threading
 import time
 from pathlib import Path
 
@@ -29,6 +26,7 @@ from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_c
                                       resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.training.actor import VariableSource
+from hvc_core.training.stopping import StopOnSignals
 
 KIND = "highlevel"
 
@@ -61,47 +59,10 @@ class _SerialPool:
             a.env.close()
 
 
-class _RayPool:
-    def __init__(self, cfg_dict: dict, n: int, seed: int, address: str | None):
-        from hvc_core.training.system import _RemoteSource, init_ray
-        self.ray = init_ray(address)
-        self.source_handle = self.ray.remote(num_cpus=0)(VariableSource).remote()
-        remote = self.ray.remote(num_cpus=1)(HLActor)
-        self.actors = [remote.remote(cfg_dict, seed * 1000 + i + 1, _RemoteSource(self.source_handle)) for i in range(n)]
-        self.pending: dict = {}
-
-    def publish(self, version, params):
-        self.ray.get(self.source_handle.set.remote(version, params))
-
-    def gather(self, per_call):
-        for a in self.actors:
-            if a not in self.pending.values():
-                self.pending[a.collect.remote(per_call)] = a
-        done, _ = self.ray.wait(list(self.pending), num_returns=1)
-        out = []
-        for ref in done:
-            actor = self.pending.pop(ref)
-            out.append(self.ray.get(ref))
-            self.pending[actor.collect.remote(per_call)] = actor
-        return out
-
-    def poll(self, per_call) -> list:
-        """Whatever the actors have finished, without waiting (each is given more work)."""
-        for a in self.actors:
-            if a not in self.pending.values():
-                self.pending[a.collect.remote(per_call)] = a
-        done, _ = self.ray.wait(list(self.pending), num_returns=len(self.pending), timeout=0)
-        out = []
-        for ref in done:
-            actor = self.pending.pop(ref)
-            out.append(self.ray.get(ref))
-            self.pending[actor.collect.remote(per_call)] = actor
-        return out
-
-    def close(self):
-        for a in self.actors:
-            self.ray.kill(a)
-        self.ray.kill(self.source_handle)
+def ray_pool(cfg_dict: dict, n: int, seed: int, address: str | None):
+    """`n` high-level actors as Ray actors (seeded as `_SerialPool`'s), on a local Ray or a cluster."""
+    from hvc_core.training.system import RayPool
+    return RayPool(n, lambda i: (cfg_dict, seed * 1000 + i + 1), {}, address, actor_cls=HLActor)
 
 
 def hl_config_of(data: dict, path) -> HLConfig:
@@ -159,7 +120,7 @@ def saved_config(cfg: HLConfig) -> dict:
     return {"kind": KIND, **config_to_dict(with_library(cfg))}
 
 
-class HLTrainer:
+class HLTrainer(StopOnSignals):
     def __init__(self, cfg: HLConfig, run_dir: str | Path, resume: bool = False, serial: bool = False,
                  ray_address: str | None = None, progress: bool = True):
         self.run_dir, self.progress = Path(run_dir), progress
@@ -203,7 +164,7 @@ class HLTrainer:
             self.counters["last_log"] = self.counters["last_ckpt"] = self.counters["env_steps"]
         n_actors = max(1, cfg.actors)
         self.pool = _SerialPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"]) if serial else \
-            _RayPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"], ray_address)
+            ray_pool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"], ray_address)
         self.version = 0
         self.pool.publish(self.version, self._params())
         self.replay = None
@@ -228,24 +189,6 @@ class HLTrainer:
         return {k: v.detach().clone() for k, v in self.agent.state_dict().items()}
 
     # --- the loop -----------------------------------------------------------------------------
-    def request_stop(self, *_a) -> None:
-        self.stop_requested = True
-
-    @contextlib.contextmanager
-    def _stop_on_signals(self):
-        handlers = {}
-        if threading.current_thread() is threading.main_thread():
-            handlers = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-
-    def train(self) -> dict:
-        with self._stop_on_signals():
-            return self._train()
-
     def _insert(self, trajs: list) -> None:
         if self.replay is None:
             self.replay = TrajectoryReplay(self.cfg.replay_capacity, replay_spec(trajs[0]), self.cfg.seed)

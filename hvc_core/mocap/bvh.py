@@ -7,7 +7,6 @@ naming the file, the line and what was expected.
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np

@@ -206,7 +206,7 @@ def graph_with_measured_cuts(graph: dict, experts: str, library: str = "", cfg: 
     cuts (its measured ones, else the pose-matched ones)."""
     from hvc_core.skills.controllers import CUT_WINDOW, SwitchingEnv
     from hvc_core.skills.distill import expert_paths
-    from hvc_core.skills.tracker import _library, load_policy
+    from hvc_core.skills.build import _library, load_policy
     from hvc_core.tracking.env import TrackingConfig
 
     plain = {k: v for k, v in graph.items() if k not in ("cuts", "cuts_description")}
@@ -239,7 +239,8 @@ def experts_along_graph(transitions: str, experts: str, episodes: int = 34, libr
     names drives), evaluated like a switching controller on its held-out starts: the level a
     controller distilled from them starts at."""
     from hvc_core.skills.distill import ExpertMixture, expert_paths
-    from hvc_core.skills.tracker import evaluate, load_policy, make_env
+    from hvc_core.skills.build import load_policy, make_env
+    from hvc_core.skills.evaluation import evaluate
 
     env = make_env({"controller": "switching", "transitions": str(transitions), "library": library}, "eval")
     policies = {b: load_policy(p)[0] for b, p in expert_paths(experts, env.behaviours).items()}

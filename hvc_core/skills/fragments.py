@@ -14,7 +14,7 @@ import torch
 
 from hvc_core.io import portable_path, read_json, write_json_atomic
 from hvc_core.runs.checkpoint import resolve_checkpoint
-from hvc_core.skills.tracker import load_policy, make_env
+from hvc_core.skills.build import load_policy, make_env
 
 FORMAT = "hvc-fragments-v1"
 KEY_SIZE = 3 + 3 + 12
@@ -22,7 +22,7 @@ KEY_SIZE = 3 + 3 + 12
 
 def pose_key(env) -> np.ndarray:
     """Feature key of the current state: velocimeter, world z in root frame, end effectors."""
-    s, d, h = env.sim.proprio_slices, env.sim.data, env.humanoid
+    d, h = env.sim.data, env.humanoid
     rot = d.xmat[h.root_body].reshape(3, 3)
     return np.concatenate([d.sensordata[h.sensor_velocimeter], rot[2], env.sim.end_effectors_egocentric().ravel()])
 

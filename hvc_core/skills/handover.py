@@ -55,7 +55,7 @@ class HandoverStarts:
 
     def __init__(self, cfg: HandoverConfig, seed: int = 0):
         from hvc_core.skills.networks import NumpyPolicyMean
-        from hvc_core.skills.tracker import load_policy, make_env
+        from hvc_core.skills.build import load_policy, make_env
         check_handover(cfg)
         self.cfg = cfg
         self.fraction = cfg.fraction

@@ -98,7 +98,7 @@ def save_mirrored_skill(source: str | Path, out: str | Path, library: str | Path
     checkpoint at `out` (atomically): config clip `<clip>_mirror` in `library`, which must
     hold that clip; `mirror_of` names the source checkpoint."""
     from hvc_core.mocap.clip_library import DEFAULT_LIBRARY, load_library
-    from hvc_core.skills.tracker import config_from_dict, config_to_dict, make_policy
+    from hvc_core.skills.build import config_from_dict, config_to_dict, make_policy
 
     src = resolve_checkpoint(source)
     data = load_checkpoint(src)

@@ -1,14 +1,9 @@
-"""Training and evaluating a single-clip tracking skill (and the controller varieties that
-share its learner): config, environment factory, reference data, evaluation, the loop
-with metrics, checkpoints and resume."""
+"""`hvc train-ll`: the training loop of a single-clip tracking skill (and of the controller
+varieties that share its learner): pre-training or distillation, actor–learner RL, metrics,
+evaluation, checkpoints and resume."""
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import json
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -19,120 +14,19 @@ from hvc_core.io import write_json_atomic
 from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
                                      resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
-from hvc_core.skills.distill import DistillConfig, ExpertMixture, dagger, expert_paths
-from hvc_core.skills.handover import HandoverConfig
-from hvc_core.skills.learner import LearnerConfig, TrackingLearner
-from hvc_core.skills.networks import GaussianPolicy
-from hvc_core.tracking.env import TrackingConfig, TrackingEnv
-from hvc_core.tracking.reward import heading_error
-from hvc_core.training.system import ActorLearnerSystem, SystemConfig
+from hvc_core.skills.build import (SkillConfig, _PolicyFactory, config_differences, config_from_dict, config_to_dict,
+                                   load_policy, make_env)
+from hvc_core.skills.distill import ExpertMixture, dagger, expert_paths
+from hvc_core.skills.evaluation import evaluate
+from hvc_core.skills.learner import TrackingLearner
+from hvc_core.training.stopping import StopOnSignals
+from hvc_core.training.system import ActorLearnerSystem
 
-CONTROLLERS = ("clip", "steerable", "switching")
 # Keys that may differ on --resume: budget and resources, not the experiment.
 RESUMABLE_CHANGES = {"steps", "system.actors", "eval_every", "checkpoint_every", "log_every", "eval_episodes"}
 # Keys that must agree with an --init-from source: the task and the network shapes.
 INIT_FROM_MUST_MATCH = ("controller", "clip", "library", "held_out_every", "tracking.",
                         "learner.hidden", "learner.sigma")
-
-
-@dataclasses.dataclass(frozen=True)
-class SkillConfig:
-    controller: str = "clip"
-    clip: str = ""
-    library: str = ""  # empty: the shipped library
-    transitions: str = ""  # switching controller: the transition-graph file
-    steps: int = 200_000  # env steps to train for
-    seed: int = 0
-    held_out_every: int = 5  # every k-th start frame is held out for evaluation
-    eval_every: int = 20_000
-    eval_episodes: int = 10
-    checkpoint_every: int = 20_000
-    log_every: int = 2_000
-    keep_checkpoints: int = 3
-    learner: LearnerConfig = LearnerConfig()
-    system: SystemConfig = SystemConfig()
-    tracking: TrackingConfig = TrackingConfig()
-    distill: DistillConfig = DistillConfig()  # switching controller: expert initialisation
-    handover: HandoverConfig = HandoverConfig()  # training episodes started from other skills' states
-    # A policy checkpoint (shipped skill or run) whose actor starts this run in place of
-    # pre-training/distillation; its env steps, episodes, wall time and learner steps carry on.
-    init_from: str = ""
-
-
-def config_to_dict(cfg) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def config_from_dict(d: dict) -> SkillConfig:
-    from hvc_core.tracking.reward import RewardConfig
-    d = dict(d)
-    d["learner"] = LearnerConfig(**{**d.get("learner", {}), "hidden": tuple(d.get("learner", {}).get("hidden", (512, 256)))})
-    d["system"] = SystemConfig(**d.get("system", {}))
-    tr = dict(d.get("tracking", {}))
-    tr["reward"] = RewardConfig(**tr.get("reward", {}))
-    d["tracking"] = TrackingConfig(**tr)
-    d["distill"] = DistillConfig(**d.get("distill", {}))
-    h = dict(d.get("handover") or {})
-    d["handover"] = HandoverConfig(**{**h, "skills": tuple(h.get("skills", ()))})
-    return SkillConfig(**d)
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def config_differences(a: dict, b: dict) -> list[str]:
-    fa, fb = _flatten(a), _flatten(b)
-    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
-
-
-# --- environments --------------------------------------------------------------------------
-def _library(cfg_library: str):
-    from hvc_core.mocap.clip_library import DEFAULT_LIBRARY, load_library
-    return load_library(cfg_library or DEFAULT_LIBRARY)
-
-
-def make_env(cfg_dict: dict, split: str = "train", seed: int = 0):
-    """The training (or held-out evaluation) environment of a skill config (picklable args)."""
-    cfg = config_from_dict(cfg_dict)
-    lib = _library(cfg_dict.get("library", ""))
-    if cfg.controller == "clip":
-        if cfg.clip not in lib:
-            raise KeyError(f"clip {cfg.clip!r} is not in the library (have: {', '.join(sorted(lib))})")
-        env = TrackingEnv(lib[cfg.clip], cfg.tracking, seed=seed)
-    else:
-        from hvc_core.skills.controllers import make_controller_env
-        env = make_controller_env(cfg, lib, seed)
-    starts = np.arange(env.num_start_frames)
-    held = starts[starts % cfg.held_out_every == cfg.held_out_every // 2]
-    if split != "all":
-        env.start_frames = held if split == "eval" else np.setdiff1d(starts, held)
-    if split == "train" and cfg.handover.skills:
-        from hvc_core.skills.handover import HandoverStarts
-        env.handover = HandoverStarts(cfg.handover, seed=seed)
-    return env
-
-
-def make_policy(cfg_dict: dict, obs_size: int, action_size: int) -> GaussianPolicy:
-    lc = config_from_dict(cfg_dict).learner
-    return GaussianPolicy(obs_size, action_size, lc.hidden, lc.sigma)
-
-
-class _PolicyFactory:
-    """Picklable policy constructor for the actors."""
-
-    def __init__(self, cfg_dict):
-        self.cfg_dict = cfg_dict
-
-    def __call__(self, obs_size, action_size):
-        return make_policy(self.cfg_dict, obs_size, action_size)
 
 
 def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -144,82 +38,8 @@ def observation_stats(env, ref_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return ref_obs.mean(0), np.maximum(ref_obs.std(0), floor)
 
 
-# --- evaluation ----------------------------------------------------------------------------
-def evaluate(policy: GaussianPolicy, env, episodes: int, deterministic: bool = True, record: bool = False) -> dict:
-    """Mean fraction tracked, per-step reward and energies over held-out starts (spread
-    evenly over the env's start frames; `start_frames` lists those used), with E_qvel split into the shares of the body parts
-    (`energy_qvel_legs` …, summing to `energy_qvel`) and the mean joint speed |q_vel| of the
-    walker and of its reference (`joint_speed`, `reference_joint_speed`: a walker that moves
-    its joints faster than the reference shows it here), and `mean_reward_heading_aligned`: the
-    same reward with the walker turned onto the reference's heading each step, i.e. what the
-    unobservable heading drift (`heading_error`) costs. For an env with seams (the switching controller),
-    also `segments`: for each way into a segment ("start->b" or "a->b"), how many segments
-    were entered that way and how many of them ended in a fall, i.e. where it falls."""
-    starts = list(env.start_frames)
-    if episodes < len(starts):
-        starts = [starts[(i * len(starts)) // episodes] for i in range(episodes)]
-    fracs, rewards, lengths, energies, logs, headings, aligned = [], [], [], {}, [], [], []
-    segments: dict[str, dict[str, int]] = {}
-    parts = env.humanoid.joint_parts()
-    qvel_parts = {p: [] for p in parts}  # each part's share of E_qvel (the shares sum to it)
-    speeds, ref_speeds = [], []  # mean |joint velocity| of the walker and of its reference
-    used = set()  # the start frames evaluated
-    for i in range(episodes):
-        obs = env.reset(start_frame=int(starts[i % len(starts)]))
-        used.add(int(env.start_frame))
-        ep_r, ep_aligned, n, budget = [], [], 0, env.episode_budget
-        ep_log = {"start_frame": int(env.start_frame), "rewards": [], "energies": [], "qpos": []}
-        while True:
-            with torch.no_grad():
-                o = torch.as_tensor(obs)
-                a = policy(o) if deterministic else policy.sample(o)
-            res = env.step(a.numpy())
-            n += 1
-            ep_r.append(res.reward)
-            ref = env.reference_features(env.frame)
-            headings.append(heading_error(env.sim.data.qpos[3:7], ref.root_quat))
-            ep_aligned.append(env.heading_aligned_reward())
-            qvel = env.sim.data.qvel[env.humanoid.joint_qvel]
-            dv = np.abs(qvel - ref.joints_vel)
-            speeds.append(np.abs(qvel).mean())
-            ref_speeds.append(np.abs(ref.joints_vel).mean())
-            for p, idx in parts.items():
-                qvel_parts[p].append(dv[idx].sum() / len(dv))
-            for k, v in res.energies.items():
-                energies.setdefault(k, []).append(v)
-            if record:
-                ep_log["rewards"].append(res.reward)
-                ep_log["energies"].append(res.energies)
-                ep_log["qpos"].append(env.sim.data.qpos.tolist())
-            obs = res.observation
-            if res.done:
-                break
-        fracs.append(min(1.0, n / max(budget, 1)))
-        if getattr(env, "seams", None) is not None:
-            ways = [f"start->{env.sequence[0]}"] + [f"{a}->{b}" for t, a, b in env.seams if t < n]
-            for w in ways:
-                segments.setdefault(w, {"entered": 0, "fell": 0})["entered"] += 1
-            segments[ways[-1]]["fell"] += int(res.terminated)
-        rewards.append(float(np.mean(ep_r)))
-        aligned.append(float(np.mean(ep_aligned)))
-        lengths.append(n)
-        logs.append(ep_log)
-    out = {"episodes": episodes, "start_frames": sorted(used),
-           "fraction_tracked": float(np.mean(fracs)), "mean_reward": float(np.mean(rewards)),
-           "episode_length": float(np.mean(lengths)),
-           **{f"energy_{k}": float(np.mean(v)) for k, v in energies.items()},
-           **{f"energy_qvel_{p}": float(np.mean(v)) for p, v in qvel_parts.items()},
-           "heading_error": float(np.mean(headings)), "mean_reward_heading_aligned": float(np.mean(aligned)),
-           "joint_speed": float(np.mean(speeds)), "reference_joint_speed": float(np.mean(ref_speeds))}
-    if segments:
-        out["segments"] = dict(sorted(segments.items()))
-    if record:
-        out["logs"] = logs
-    return out
-
-
 # --- the training loop ---------------------------------------------------------------------
-class SkillTrainer:
+class SkillTrainer(StopOnSignals):
     """`hvc train-ll`: pre-train, then actor–learner RL with metrics, evaluation and
     checkpoints in a run folder; resumable."""
 
@@ -364,27 +184,6 @@ class SkillTrainer:
                             "eval_mean_reward": res["mean_reward"]})
         return res
 
-    def request_stop(self, *_signal_args) -> None:
-        """Finish the current iteration, then evaluate, checkpoint and return (SIGINT/SIGTERM)."""
-        self.stop_requested = True
-
-    @contextlib.contextmanager
-    def _stop_on_signals(self):
-        """SIGINT/SIGTERM call `request_stop` while training (main thread only)."""
-        handlers = {}
-        if threading.current_thread() is threading.main_thread():
-            handlers = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
-
-    def train(self) -> dict:
-        """Train until `cfg.steps` env steps or a stop request; always ends on a checkpoint."""
-        with self._stop_on_signals():
-            return self._train()
-
     def _train(self) -> dict:
         from tqdm import tqdm
         cfg, c, sysm = self.cfg, self.counters, self.system
@@ -457,20 +256,3 @@ class SkillTrainer:
         self.system.close()
         self.metrics.close()
         self.evals.close()
-
-
-def load_policy(checkpoint_path: str | Path) -> tuple[GaussianPolicy, dict]:
-    """Rebuild a skill's policy from a checkpoint alone (config JSON + weights)."""
-    return policy_from_checkpoint(load_checkpoint(checkpoint_path), checkpoint_path)
-
-
-def policy_from_checkpoint(data: dict, checkpoint_path: str | Path) -> tuple[GaussianPolicy, dict]:
-    """The policy (frozen) and config of an already loaded checkpoint; errors name its file."""
-    cfg = data["config"]
-    policy = make_policy(cfg, int(data["obs_size"]), int(data["action_size"]))
-    try:
-        policy.load_state_dict(data["learner"]["policy"])
-    except (RuntimeError, KeyError) as e:
-        raise CheckpointError(f"{checkpoint_path}: policy weights do not match its config ({str(e)[:160]})") from None
-    policy.requires_grad_(False)
-    return policy, cfg

@@ -126,29 +126,41 @@ def init_ray(address: str | None = None):
 
 
 class RayPool:
-    def __init__(self, n, make_actor_args, actor_kwargs: dict, address: str | None):
+    """`n` actors as Ray actors (one CPU each) pulling parameters from one remote variable
+    source; each is kept busy with `collect(per_call)` calls. `actor_cls(*make_actor_args(i),
+    source=…, **actor_kwargs)` builds actor i (by default the skills' `Actor`)."""
+
+    def __init__(self, n, make_actor_args, actor_kwargs: dict, address: str | None, actor_cls=None):
         self.ray = init_ray(address)
         self.source_handle = self.ray.remote(num_cpus=0)(VariableSource).remote()
-        remote_actor = self.ray.remote(num_cpus=1)(Actor)
+        remote_actor = self.ray.remote(num_cpus=1)(actor_cls or Actor)
         self.actors = [remote_actor.remote(*make_actor_args(i), source=_RemoteSource(self.source_handle),
                                            **actor_kwargs) for i in range(n)]
         self.pending: dict = {}
-        self._per_call = None
 
     def publish(self, version, params):
         self.ray.get(self.source_handle.set.remote(version, params))
 
-    def gather(self, per_call):
+    def _finished(self, per_call, wait: bool) -> list:
         for a in self.actors:
             if a not in self.pending.values():
                 self.pending[a.collect.remote(per_call)] = a
-        done, _ = self.ray.wait(list(self.pending), num_returns=1)
+        done, _ = (self.ray.wait(list(self.pending), num_returns=1) if wait else
+                   self.ray.wait(list(self.pending), num_returns=len(self.pending), timeout=0))
         out = []
         for ref in done:
             actor = self.pending.pop(ref)
             out.append(self.ray.get(ref))
             self.pending[actor.collect.remote(per_call)] = actor
         return out
+
+    def gather(self, per_call) -> list:
+        """The results of at least one actor's call (waits for the first to finish)."""
+        return self._finished(per_call, wait=True)
+
+    def poll(self, per_call) -> list:
+        """Whatever the actors have finished, without waiting (each is given more work)."""
+        return self._finished(per_call, wait=False)
 
     def close(self):
         for a in self.actors:
