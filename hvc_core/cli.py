@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_mocap_parsers(sub)
     from hvc_core.cli_skills import add_parsers as add_skill_parsers
     add_skill_parsers(sub)
+    from hvc_core.cli_zoo import add_parsers as add_zoo_parsers
+    add_zoo_parsers(sub)
     app = sub.add_parser("app", help="start the Streamlit dashboard (bound to 127.0.0.1 unless asked)")
     app.add_argument("--port", type=int, default=8501)
     app.add_argument("--runs", default="runs", help="runs folder to show (default: runs)")

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from analyses.images import heatmap, scatter, upscale, write_png
+
 ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison", "switches",
             "switch", "occlusion")
 SWITCH_ANALYSES = ("switches", "switch")
@@ -31,42 +33,6 @@ def _jsonable(x):
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
-
-
-def _png(path: Path, img: np.ndarray) -> None:
-    import imageio.v2 as imageio
-    from hvc_core.io import atomic_path
-    with atomic_path(path) as tmp:
-        imageio.imwrite(tmp, np.asarray(img, np.uint8), format="PNG")
-
-
-def _upscale(img: np.ndarray, scale: int) -> np.ndarray:
-    return np.repeat(np.repeat(img, scale, 0), scale, 1)
-
-
-def _heatmap(values: np.ndarray, scale: int, rows=(), cols=()) -> np.ndarray:
-    """A [0, 1] matrix as an RGB image, with white lines before the given rows and columns."""
-    from analyses.saliency import colourise
-    img = _upscale(colourise(values), scale)
-    for b in rows:
-        img[b * scale, :] = 255
-    for b in cols:
-        img[:, b * scale] = 255
-    return img
-
-
-def _scatter(groups: list[tuple[np.ndarray, tuple]], size: int = 480, dot: int = 3) -> np.ndarray:
-    """Points (n, 2) of each group as coloured dots on a white square, one shared scale."""
-    pts = np.concatenate([g for g, _ in groups if len(g)])
-    lo, hi = pts.min(0), pts.max(0)
-    span = np.where(hi - lo > 0, hi - lo, 1.0)
-    img = np.full((size, size, 3), 255, np.uint8)
-    for g, colour in groups:
-        for x, y in g:
-            c = int(dot + (x - lo[0]) / span[0] * (size - 1 - 2 * dot))
-            r = int(size - 1 - dot - (y - lo[1]) / span[1] * (size - 1 - 2 * dot))
-            img[max(r - dot, 0):r + dot + 1, max(c - dot, 0):c + dot + 1] = colour
-    return img
 
 
 def _name(rec: dict) -> str:
@@ -96,7 +62,7 @@ def _saliency(records, args, out: Path | None) -> dict:
             tiles = [np.concatenate([frames[t], S.overlay(frames[t], m)], 1) for t, m in zip(r["steps"], r["maps"])]
             tiles = tiles[:16] + [np.zeros_like(tiles[0])] * (-len(tiles[:16]) % 4)
             grid = np.concatenate([np.concatenate(tiles[i:i + 4], 1) for i in range(0, len(tiles), 4)], 0)
-            _png(out / f"saliency_{name}.png", _upscale(grid, 2))
+            write_png(out / f"saliency_{name}.png", upscale(grid, 2))
             S.saliency_video(rec, r["maps"], out / f"saliency_{name}.mp4", steps=r["steps"])
     return {"method": args.method, "target": args.target, "clip": res[0]["clip"], "norm": res[0]["norm"],
             "clip_percentile": args.clip_percentile, "log_prob_of": res[0]["log_prob_of"], "records": rows}
@@ -127,7 +93,7 @@ def _transitions(records, args, out: Path | None) -> dict:
     top = sorted(zip(src, dst), key=lambda sd: -counts[sd])[:10]
     series = {_name(r): T.fragment_timeseries(r, lib) for r in records}
     if out is not None:
-        _png(out / "transitions.png", _heatmap(d["density"], 6, d["boundaries"], d["boundaries"]))
+        write_png(out / "transitions.png", heatmap(d["density"], 6, d["boundaries"], d["boundaries"]))
         np.savez_compressed(out / "transitions.npz", counts=counts, density=d["density"], order=d["order"])
         where = np.empty(len(frags), int)
         where[d["positions"]] = np.arange(len(frags))
@@ -137,7 +103,7 @@ def _transitions(records, args, out: Path | None) -> dict:
             img = np.zeros((len(frags) + 2, len(rec["steps"]["reward"])))
             img[where[[ids[f] for f in s["fragment"]]], s["step"]] = 1.0  # rows: fragments in clip/time order
             img[-1, s["reward_steps"]] = 0.6  # reward events along the bottom
-            _png(out / f"timeseries_{_name(rec)}.png", _heatmap(img, 4, d["boundaries"]))
+            write_png(out / f"timeseries_{_name(rec)}.png", heatmap(img, 4, d["boundaries"]))
     return {"fragments": len(frags), "transitions": d["transitions"],
             "within_clip_share": float(counts[src[same], dst[same]].sum() / n),
             "forward_in_clip_share": float(counts[src[forward], dst[forward]].sum() / n),
@@ -156,8 +122,8 @@ def _query_keys(records, args, out: Path | None) -> dict:
     if out is not None:
         queries = np.concatenate(r["queries_2d"]) if r["queries_2d"] else np.zeros((0, 2))
         selected = np.concatenate(r["selected_2d"]) if r["selected_2d"] else np.zeros((0, 2))
-        _png(out / "query_keys.png", _scatter([(r["keys_2d"], (170, 170, 170)), (queries, (40, 90, 200)),
-                                               (selected, (220, 60, 30))]))
+        write_png(out / "query_keys.png", scatter([(r["keys_2d"], (170, 170, 170)), (queries, (40, 90, 200)),
+                                                   (selected, (220, 60, 30))]))
         np.savez_compressed(out / "query_keys.npz", keys_2d=r["keys_2d"], queries_2d=queries, selected_2d=selected,
                             components=r["components"])
     return {"fragments_selected": r["fragments_selected"], "explained_variance_ratio": r["explained_variance_ratio"],
@@ -177,7 +143,7 @@ def _decisions(records, args, out: Path | None) -> dict:
         if out is not None and shown is not None and len(shown):
             v = np.asarray(shown, float).T  # head outputs × decisions
             v = (v - v.min()) / (v.max() - v.min()) if v.max() > v.min() else np.zeros_like(v)
-            _png(out / f"decisions_{_name(rec)}.png", _heatmap(v, 8))
+            write_png(out / f"decisions_{_name(rec)}.png", heatmap(v, 8))
     return {"records": rows}
 
 
@@ -212,8 +178,8 @@ def _occlusion(records, args, out: Path | None) -> dict:
             strips = [frames[c][np.asarray(row[c]["steps"], int)] for c in CONDITIONS]
             n = min(8, *(len(s) for s in strips))
             if n:
-                _png(out / f"occlusion_{_name(rec)}.png",
-                     _upscale(np.concatenate([np.concatenate(list(s[:n]), 1) for s in strips], 0), 2))
+                write_png(out / f"occlusion_{_name(rec)}.png",
+                          upscale(np.concatenate([np.concatenate(list(s[:n]), 1) for s in strips], 0), 2))
     return r
 
 
@@ -264,8 +230,8 @@ def _switch_analysis(args, out: Path | None, CliError) -> dict:
         r = W.switch_survival(path, trials=trials, follow=follow, seed=seed, dest=dest)
         if out is not None:
             cells = 48
-            _png(out / "switch_survival.png", _heatmap(r["survival"], cells))
-            _png(out / "switch_steps.png", _heatmap(r["mean_steps"] / follow, cells))
+            write_png(out / "switch_survival.png", heatmap(r["survival"], cells))
+            write_png(out / "switch_steps.png", heatmap(r["mean_steps"] / follow, cells))
         return r
     if args.trials is not None or args.dest is not None:
         raise CliError("--trials and --dest are for hvc analyse switches")
