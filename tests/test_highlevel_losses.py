@@ -135,3 +135,42 @@ def test_decision_returns_and_query_losses_equal_explicit_sums():
     exp = (0.5 * ((Gd - qq) ** 2 + (Gd - qs) ** 2) * dec).sum() / n + 0.5 * (0.5 * (Gd - v) ** 2 * dec).sum() / n \
         - (qa * dec).sum() / n
     assert abs(loss.item() - exp.item()) < 1e-5
+
+
+def test_the_agents_core_steps_equal_its_lstm_with_resets_and_gradients():
+    """`Agent.cell` (acting, unrolls with episode starts) is the nn.LSTM core's own equations:
+    the same outputs, states and weight gradients as the LSTM run segment by segment."""
+    from hvc_core.highlevel.agent import Agent, AgentConfig
+    torch.manual_seed(0)
+    agent = Agent(AgentConfig(proprio_size=7, num_actions=5, lstm=16, proprio_out=8, value_hidden=(8,)))
+    T, B = 6, 2
+    p, r, a = torch.randn(T, B, 7), torch.randn(T, B), torch.randn(T, B, 5)
+    state = (torch.randn(1, B, 16), torch.randn(1, B, 16))
+    resets = torch.zeros(T, B, dtype=torch.bool)
+    resets[3, 0] = True  # column 0 starts a new episode at step 3
+    out, (h, c) = agent.unroll(p, None, r, a, state, resets)
+    x = agent.torso(p, None, r, a)
+    ref_out = []
+    for b in range(B):  # per column, nn.LSTM over each episode segment
+        s = (state[0][:, b:b + 1], state[1][:, b:b + 1])
+        cuts = [0, 3, T] if b == 0 else [0, T]
+        for lo, hi in zip(cuts, cuts[1:]):
+            if lo:
+                s = (torch.zeros_like(s[0]), torch.zeros_like(s[1]))
+            o, s = agent.core(x[lo:hi, b:b + 1], s)
+            ref_out.append((b, lo, o))
+        assert torch.allclose(h[0, b], s[0][0, 0], atol=1e-6) and torch.allclose(c[0, b], s[1][0, 0], atol=1e-6)
+    for b, lo, o in ref_out:
+        assert torch.allclose(out[lo:lo + len(o), b], o[:, 0], atol=1e-6)
+    g = torch.autograd.grad(out.sum(), agent.core.weight_hh_l0)[0]
+    x = agent.torso(p, None, r, a)
+    o1, s1 = agent.core(x[:3], state)
+    o2a, _ = agent.core(x[3:, 1:], (s1[0][:, 1:], s1[1][:, 1:]))
+    o2b, _ = agent.core(x[3:, :1], (torch.zeros(1, 1, 16), torch.zeros(1, 1, 16)))
+    g_ref = torch.autograd.grad(o1.sum() + o2a.sum() + o2b.sum(), agent.core.weight_hh_l0)[0]
+    assert torch.allclose(g, g_ref, atol=1e-5)
+    assert g.abs().sum() > 0
+    # one acting step equals a one-step unroll
+    h1, (hs, cs) = agent.step(p[:1, :1], None, r[:1, :1], a[:1, :1], (state[0][:, :1], state[1][:, :1]))
+    o_ref, (h_ref, c_ref) = agent.core(x[:1, :1], (state[0][:, :1], state[1][:, :1]))
+    assert torch.allclose(h1, o_ref[0], atol=1e-6) and torch.allclose(cs, c_ref, atol=1e-6)

@@ -149,13 +149,24 @@ class Agent(nn.Module):
             out, state = self.core(x, state)
             return out, state
         outs = []
-        h, c = state
+        h, c = state[0][0], state[1][0]
         for t in range(x.shape[0]):
-            keep = (1.0 - resets[t].float()).view(1, -1, 1)
-            h, c = h * keep, c * keep
-            o, (h, c) = self.core(x[t:t + 1], (h, c))
-            outs.append(o)
-        return torch.cat(outs), (h, c)
+            keep = (1.0 - resets[t].float()).view(-1, 1)
+            h, c = self.cell(x[t], (h * keep, c * keep))
+            outs.append(h)
+        return torch.stack(outs), (h.unsqueeze(0), c.unsqueeze(0))
+
+    def cell(self, x, state: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of the core, (B, core_in) and (B, lstm) states → new (h, c): the same
+        weights and equations as `self.core`, without nn.LSTM's per-call overhead (≈ 3× faster
+        for the single steps of acting and of unrolls with episode starts)."""
+        core = self.core
+        return torch.lstm_cell(x, state, core.weight_ih_l0, core.weight_hh_l0, core.bias_ih_l0, core.bias_hh_l0)
+
+    def step(self, proprio, frames, prev_reward, prev_action, state):
+        """`unroll` for one step of one episode (acting): (1, 1, …) inputs → (1, lstm), state."""
+        h, c = self.cell(self.torso(proprio, frames, prev_reward, prev_action)[0], (state[0][0], state[1][0]))
+        return h, (h.unsqueeze(0), c.unsqueeze(0))
 
     # --- heads ------------------------------------------------------------------------------
     def masked_logits(self, h, mask=None) -> torch.Tensor:
@@ -224,8 +235,8 @@ class Policy:
         f = torch.as_tensor(obs["egocentric"]).unsqueeze(0).unsqueeze(0) if self.agent.encoder is not None else None
         r = torch.tensor([[self.prev_reward]], dtype=torch.float32)
         a = torch.as_tensor(self.prev_action).view(1, 1, -1)
-        out, self.state = self.agent.unroll(p, f, r, a, self.state)
-        self.h = out[0, 0]
+        out, self.state = self.agent.step(p, f, r, a, self.state)
+        self.h = out[0]
         return before
 
     @torch.no_grad()
