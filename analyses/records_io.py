@@ -2,23 +2,16 @@
 library, their agent, and the provenance a figure carries (commit, config hash, checkpoint)."""
 from __future__ import annotations
 
-import hashlib
 import subprocess
 from pathlib import Path
+
+from hvc_core.io import file_sha256
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 class AnalysisInputError(ValueError):
     """Input an analysis cannot use, phrased for the user (which file, what is wrong)."""
-
-
-def sha256_of(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def record_paths(targets: list[str | Path]) -> list[Path]:
@@ -85,7 +78,7 @@ def library_of(record: dict) -> dict:
     p = _resolve(a["fragments"])
     if not p.is_file():
         raise AnalysisInputError(f"{record.get('path', 'record')}: its fragment library {p} is missing")
-    if a.get("fragments_sha256") and sha256_of(p) != a["fragments_sha256"]:
+    if a.get("fragments_sha256") and file_sha256(p) != a["fragments_sha256"]:
         raise AnalysisInputError(f"{p}: sha256 differs from the one recorded in {record.get('path', 'the record')} "
                                  f"(the library changed since)")
     return load_fragments(p)
@@ -97,7 +90,7 @@ def checkpoint_of(record: dict) -> Path:
     p = _resolve(str(a.get("checkpoint", "")))
     if not a.get("checkpoint") or not p.is_file():
         raise AnalysisInputError(f"{record.get('path', 'record')}: its checkpoint {a.get('checkpoint')!r} is missing")
-    if sha256_of(p) != a.get("checkpoint_sha256"):
+    if file_sha256(p) != a.get("checkpoint_sha256"):
         raise AnalysisInputError(f"{p}: sha256 differs from the one recorded in {record.get('path', 'the record')}")
     return p
 
@@ -127,7 +120,7 @@ def provenance(records: list[dict]) -> dict:
         row = runs.setdefault(str(run), {"run": str(run), "config_sha256": "unknown", "checkpoint_sha256": [],
                                          "seeds": [], "episodes": 0})
         if (run / "config.json").is_file():
-            row["config_sha256"] = sha256_of(run / "config.json")
+            row["config_sha256"] = file_sha256(run / "config.json")
         sha = r["attrs"].get("checkpoint_sha256", "")
         if sha not in row["checkpoint_sha256"]:
             row["checkpoint_sha256"].append(sha)

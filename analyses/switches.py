@@ -245,13 +245,14 @@ def switch_survival(library_path: str | Path | None, trials: int = 8, follow: in
 def provenance(path: Path, library: dict, **settings) -> dict:
     """Commit, the fragment library's and clip library's sha256, each skill checkpoint's
     sha256, and the settings (trials, follow, seed, dest)."""
-    from analyses.records_io import git_commit, sha256_of
+    from analyses.records_io import git_commit
+    from hvc_core.io import file_sha256
     from hvc_core.highlevel.controllers import resolve_data_path
     from hvc_core.highlevel.play import repo_relative
     from hvc_core.mocap.clip_library import DEFAULT_LIBRARY
-    return {"commit": git_commit(), "fragments": repo_relative(path), "fragments_sha256": sha256_of(path),
-            "clips": repo_relative(DEFAULT_LIBRARY), "clips_sha256": sha256_of(DEFAULT_LIBRARY),
-            "skills": {r["skill"]: sha256_of(resolve_data_path(r["checkpoint"])) for r in library["skills"]},
+    return {"commit": git_commit(), "fragments": repo_relative(path), "fragments_sha256": file_sha256(path),
+            "clips": repo_relative(DEFAULT_LIBRARY), "clips_sha256": file_sha256(DEFAULT_LIBRARY),
+            "skills": {r["skill"]: file_sha256(resolve_data_path(r["checkpoint"])) for r in library["skills"]},
             **settings}
 
 

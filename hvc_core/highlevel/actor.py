@@ -80,6 +80,9 @@ class HLActor:
             self.version = version
             self.pulls += 1
 
+    def close(self) -> None:
+        self.env.close()
+
     # --- control steps ----------------------------------------------------------------------
     def _control_steps(self):
         """Records of control steps, episode after episode; after an episode's last step a

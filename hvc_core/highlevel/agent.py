@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from hvc_core.skills.networks import mlp
+
 HEADS = {"fragments": "categorical", "switching": "categorical", "query": "query", "steerable": "gaussian",
          "end_to_end": "gaussian", "ball": "gaussian"}
 
@@ -88,17 +90,6 @@ class ResNetEncoder(nn.Module):
         x = frames.reshape(-1, *frames.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0
         x = torch.relu(self.body(x)).flatten(1)
         return torch.relu(self.fc(x)).reshape(*lead, -1)
-
-
-def mlp(sizes, out_act=None) -> nn.Sequential:
-    layers = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ELU())
-    if out_act is not None:
-        layers.append(out_act)
-    return nn.Sequential(*layers)
 
 
 class Agent(nn.Module):

@@ -14,7 +14,8 @@ import torch
 from hvc_core.highlevel.actor import build_agent, build_env
 from hvc_core.highlevel.agent import Policy, agent_proprio
 from hvc_core.highlevel.play import bootstrap_ci
-from hvc_core.highlevel.trainer import file_sha256, hl_config_of
+from hvc_core.highlevel.trainer import hl_config_of
+from hvc_core.io import file_sha256
 from hvc_core.runs.checkpoint import load_checkpoint, resolve_checkpoint
 from hvc_core.runs.records import write_record
 

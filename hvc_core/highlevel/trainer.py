@@ -20,47 +20,24 @@ import torch
 from hvc_core.highlevel.actor import HLActor, build_agent, build_env
 from hvc_core.highlevel.config import HLConfig, config_differences, config_from_dict, config_to_dict
 from hvc_core.highlevel.learner import HLLearner
-from hvc_core.io import write_json_atomic
+from hvc_core.io import file_sha256, write_json_atomic
 from hvc_core.rl.replay import TrajectoryReplay
 from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
                                       resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
-from hvc_core.training.actor import VariableSource
 from hvc_core.training.stopping import StopOnSignals
 
 KIND = "highlevel"
 
 
-def file_sha256(path: str | Path) -> str:
-    import hashlib
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-class _SerialPool:
-    def __init__(self, cfg_dict: dict, n: int, seed: int):
-        self.source = VariableSource()
-        self.actors = [HLActor(cfg_dict, seed * 1000 + i + 1, self.source) for i in range(n)]
-        self._next = 0
-
-    def publish(self, version, params):
-        self.source.set(version, params)
-
-    def gather(self, per_call):
-        a = self.actors[self._next]
-        self._next = (self._next + 1) % len(self.actors)
-        return [a.collect(per_call)]
-
-    def close(self):
-        for a in self.actors:
-            a.env.close()
+def serial_pool(cfg_dict: dict, n: int, seed: int):
+    """`n` high-level actors in this process, taking turns (tests, debugging, sweeps' workers)."""
+    from hvc_core.training.system import SerialPool
+    return SerialPool(n, lambda i, source: HLActor(cfg_dict, seed * 1000 + i + 1, source))
 
 
 def ray_pool(cfg_dict: dict, n: int, seed: int, address: str | None):
-    """`n` high-level actors as Ray actors (seeded as `_SerialPool`'s), on a local Ray or a cluster."""
+    """`n` high-level actors as Ray actors (seeded as `serial_pool`'s), on a local Ray or a cluster."""
     from hvc_core.training.system import RayPool
     return RayPool(n, lambda i: (cfg_dict, seed * 1000 + i + 1), {}, address, actor_cls=HLActor)
 
@@ -163,7 +140,7 @@ class HLTrainer(StopOnSignals):
                 self.counters[k] = src.get(k, self.counters[k])
             self.counters["last_log"] = self.counters["last_ckpt"] = self.counters["env_steps"]
         n_actors = max(1, cfg.actors)
-        self.pool = _SerialPool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"]) if serial else \
+        self.pool = serial_pool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"]) if serial else \
             ray_pool(self.cfg_dict, n_actors, cfg.seed + self.counters["env_steps"], ray_address)
         self.version = 0
         self.pool.publish(self.version, self._params())

@@ -60,7 +60,9 @@ class SerialPool:
         return [a.collect(per_call)]
 
     def close(self):
-        pass
+        for a in self.actors:
+            if hasattr(a, "close"):
+                a.close()
 
 
 class RayClusterError(ConnectionError):
