@@ -60,7 +60,8 @@ def final_scores(groups: dict[str, list[Path]], metric: str = "episode_return", 
 
 def run_rows(sweep: str | Path, metric: str = "episode_return", last: int = 3) -> list[dict]:
     """One row per run of a sweep that has a metric log: its label, seed and status (from the
-    index), env and learner steps and wall time reached, the final performance as
+    index), env and learner steps and wall time reached (the index's result, else the log's last
+    row; None for logs written before rows carried it), the final performance as
     `final_scores` reads it, and the last logged window's episode length and task measure."""
     sweep = Path(sweep)
     index = json.loads((sweep / "index.json").read_text())
@@ -72,7 +73,7 @@ def run_rows(sweep: str | Path, metric: str = "episode_return", last: int = 3) -
         result = r.get("result") or {}
         rows.append({"run": r["name"], "group": r["label"], "seed": r.get("seed"), "status": r.get("status"),
                      "env_steps": int(m[-1]["env_steps"]), "learner_steps": int(m[-1]["learner_steps"]),
-                     "wall_seconds": result.get("wall_seconds"),
+                     "wall_seconds": result.get("wall_seconds", m[-1].get("wall_seconds")),
                      "final": float(np.mean([row[metric] for row in m[-last:]])),
                      "last_episode_length": m[-1].get("episode_length"), "last_task_measure": m[-1].get("task_measure")})
     return rows

@@ -58,3 +58,8 @@ def test_run_rows_read_each_runs_end(tmp_path):
     a1 = rows["a-seed1"]  # returns 0, 1, 2 over learner steps 0, 500, 1000: the last two average 1.5
     assert a1["final"] == 1.5 and a1["env_steps"] == 250 and a1["learner_steps"] == 1000 and a1["group"] == "a"
     assert rows["a-seed0"]["wall_seconds"] == 61.5 and a1["wall_seconds"] is None
+    # without a recorded result, the wall time of the log's last row (train-hl writes it on every row)
+    log = tmp_path / "a-seed1" / "metrics.jsonl"
+    log.write_text(log.read_text() + json.dumps({"learner_steps": 1200, "env_steps": 300, "episode_return": 2.0,
+                                                 "wall_seconds": 42.0}) + "\n")
+    assert {r["run"]: r for r in run_rows(tmp_path)}["a-seed1"]["wall_seconds"] == 42.0

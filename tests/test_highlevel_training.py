@@ -68,6 +68,8 @@ def test_train_resume_eval_record_resimulate(tmp_path):
     steps = [row["learner_steps"] for row in rows]
     assert steps == sorted(steps) and all(k in rows[-1] for k in ("episode_return", "entropy", "value_loss",
                                                                    "decisions_per_episode", "env_steps"))
+    walls = [row["wall_seconds"] for row in rows]  # training time so far, carried over the resume
+    assert walls == sorted(walls) and walls[0] > 0 and abs(walls[-1] - second["wall_seconds"]) < 1e-6
     # another task's run may not be resumed with this one's config
     r = _hvc("train-hl", "--task", "walls", "--controller", "fragments", "--run", str(run), "--steps", "3000",
              "--serial", "--resume")

@@ -203,6 +203,7 @@ class HLTrainer(StopOnSignals):
                     self.version += 1
                     self.pool.publish(self.version, self._params())
             if c["env_steps"] - c["last_log"] >= cfg.log_every:
+                c["wall_seconds"] = time.perf_counter() - t_start
                 self._log(w, bar)
                 c["last_log"] = c["env_steps"]
             if c["env_steps"] - c["last_ckpt"] >= cfg.checkpoint_every:
@@ -210,9 +211,9 @@ class HLTrainer(StopOnSignals):
                 c["last_ckpt"] = c["env_steps"]
                 self.checkpoint()
         bar.close()
+        c["wall_seconds"] = time.perf_counter() - t_start
         if w["episodes"] or w["losses"]:
             self._log(w, bar)
-        c["wall_seconds"] = time.perf_counter() - t_start
         c["last_ckpt"] = c["env_steps"]
         path = self.checkpoint()
         return {"env_steps": c["env_steps"], "learner_steps": c["learner_steps"], "updates": c["updates"],
@@ -222,7 +223,7 @@ class HLTrainer(StopOnSignals):
     def _log(self, w: dict, bar) -> None:
         c, now = self.counters, time.perf_counter()
         row = {"learner_steps": c["learner_steps"], "env_steps": c["env_steps"], "episodes": c["episodes"],
-               "updates": c["updates"]}
+               "updates": c["updates"], "wall_seconds": c["wall_seconds"]}  # training time so far, resumes included
         eps = w["episodes"]
         if eps:
             row["episode_return"] = float(np.mean([e["return"] for e in eps]))
