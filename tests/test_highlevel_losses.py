@@ -174,3 +174,21 @@ def test_the_agents_core_steps_equal_its_lstm_with_resets_and_gradients():
     h1, (hs, cs) = agent.step(p[:1, :1], None, r[:1, :1], a[:1, :1], (state[0][:, :1], state[1][:, :1]))
     o_ref, (h_ref, c_ref) = agent.core(x[:1, :1], (state[0][:, :1], state[1][:, :1]))
     assert torch.allclose(h1, o_ref[0], atol=1e-6) and torch.allclose(cs, c_ref, atol=1e-6)
+
+
+def test_svg0_samples_stay_in_the_controllers_range_and_carry_no_gradient_past_it():
+    """The learner's reparameterised action is clamped as the actor clamps it: inside the
+    range d a / d μ = 1, past the bound 0 (Q is never trained out there)."""
+    from hvc_core.highlevel.agent import Agent, AgentConfig
+    from hvc_core.highlevel.config import HLConfig
+    from hvc_core.highlevel.learner import HLLearner
+    agent = Agent(AgentConfig(controller="steerable", proprio_size=5, num_actions=1, action_low=-1.5,
+                              action_high=1.5, lstm=8, proprio_out=4, value_hidden=(4,)))
+    learner = HLLearner(agent, HLConfig(task="go_to_target", controller="steerable"))
+    mu = torch.full((400, 1), 1.3, requires_grad=True)
+    a = learner.sampled_action(mu, torch.full((400, 1), 0.5))
+    assert float(a.detach().max()) == 1.5 and float(a.detach().min()) >= -1.5
+    inside = (a.detach() < 1.5).float()
+    assert 0 < float(inside.sum()) < 400  # some samples past the bound, some inside
+    (g,) = torch.autograd.grad(a.sum(), mu)
+    assert torch.equal(g, inside)

@@ -78,6 +78,14 @@ class HLLearner:
         info.update(loss=float(loss.detach()), grad_norm=float(grad_norm))
         return info
 
+    def sampled_action(self, mu, sigma) -> torch.Tensor:
+        """μ + σε, reparameterised, clamped to the controller's range as the actor clamps it:
+        Q is only ever trained on actions inside the range, so the SVG(0) gradient must not
+        follow Q's extrapolation beyond it (a sample past the bound contributes none, and μ
+        is not pulled onto the bound of its tanh)."""
+        eps = torch.randn(mu.shape, generator=self.gen)
+        return (mu + sigma * eps).clamp(self.agent.cfg.action_low, self.agent.cfg.action_high)
+
     def _gaussian_losses(self, out, out_t, b, T):
         cfg, ag, tg = self.cfg, self.agent, self.target
         a = b["action"].float()
@@ -87,15 +95,14 @@ class HLLearner:
         with torch.no_grad():
             q_t_taken = tg.q_value(out_t[:T], a)
             mu_t, sig_t = tg.gaussian(out_t[1:])
-            a_next = mu_t + sig_t * torch.randn(mu_t.shape, generator=self.gen)
+            a_next = self.sampled_action(mu_t, sig_t)
             q_sample = tg.q_value(out_t[1:], a_next)
             q_running = tg.q_value(out_t[1:], a)
             dec_next = torch.cat([b["decision"][1:], torch.ones_like(b["decision"][:1])]) > 0
             v_next = torch.where(dec_next, q_sample, q_running)
         critic, info = retrace_critic_loss(q_taken, q_t_taken, v_next, log_pi, b["log_mu"], b["reward"], b["discount"],
                                            b["decision"], b["mask"], cfg.retrace_lambda)
-        eps = torch.randn(mu.shape, generator=self.gen)
-        q_s = self._frozen_q(out[:T].detach(), mu + sigma * eps)
+        q_s = self._frozen_q(out[:T].detach(), self.sampled_action(mu, sigma))
         actor, ainfo = svg0_loss(q_s, gaussian_entropy(sigma), b["decision"], b["mask"], cfg.entropy_cost)
         info.update(ainfo, entropy=float((gaussian_entropy(sigma).detach() * b["decision"]).sum()
                                          / b["decision"].sum().clamp(min=1)))
