@@ -194,21 +194,27 @@ class FragmentsController(DecisionEnv):
                 for t in range(f["length"])]
 
 
+def _load_controller(env: TaskEnv, name: str, checkpoint: str | Path | None):
+    """A trained switching or steerable controller for the humanoid: its checkpoint path (the
+    shipped `skills/<name>.pt` by default), its policy's mean action (NumPy) and the controller
+    environment its config builds (graph, segments and cuts; or the steered clip)."""
+    from hvc_core.skills.build import load_policy, make_env
+    from hvc_core.skills.networks import NumpyPolicyMean
+    if env.body.name != "humanoid":
+        raise ValueError(f"controller {name!r} drives the humanoid, not the {env.body.name!r} body")
+    path = resolve_data_path(checkpoint or DATA / "skills" / f"{name}.pt")
+    torch_policy, cfg = load_policy(path)
+    if cfg.get("controller") != name:
+        raise ValueError(f"{path}: not a {name} controller (controller {cfg.get('controller')!r})")
+    return path, NumpyPolicyMean(torch_policy), make_env(cfg, "all")
+
+
 class SwitchingController(DecisionEnv):
     controller = "switching"
 
     def __init__(self, env: TaskEnv, checkpoint: str | Path | None = None, start_behaviour: str | None = None):
         super().__init__(env)
-        from hvc_core.skills.build import load_policy, make_env
-        if env.body.name != "humanoid":
-            raise ValueError(f"controller 'switching' drives the humanoid, not the {env.body.name!r} body")
-        self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "switching.pt")
-        from hvc_core.skills.networks import NumpyPolicyMean
-        torch_policy, cfg = load_policy(self.checkpoint)
-        self.policy = NumpyPolicyMean(torch_policy)
-        if cfg.get("controller") != "switching":
-            raise ValueError(f"{self.checkpoint}: not a switching controller (controller {cfg.get('controller')!r})")
-        sw = make_env(cfg, "all")
+        self.checkpoint, self.policy, sw = _load_controller(env, "switching", checkpoint)
         self.behaviours = list(sw.behaviours)
         self.graph, self.segments, self.cuts = sw.graph, sw.segments, sw.cuts
         if start_behaviour is not None and start_behaviour not in self.behaviours:
@@ -263,16 +269,8 @@ class SteerableController(DecisionEnv):
 
     def __init__(self, env: TaskEnv, checkpoint: str | Path | None = None):
         super().__init__(env)
-        from hvc_core.skills.build import load_policy, make_env
-        if env.body.name != "humanoid":
-            raise ValueError(f"controller 'steerable' drives the humanoid, not the {env.body.name!r} body")
-        self.checkpoint = resolve_data_path(checkpoint or DATA / "skills" / "steerable.pt")
-        from hvc_core.skills.networks import NumpyPolicyMean
-        torch_policy, cfg = load_policy(self.checkpoint)
-        self.policy = NumpyPolicyMean(torch_policy)
-        if cfg.get("controller") != "steerable":
-            raise ValueError(f"{self.checkpoint}: not a steerable controller (controller {cfg.get('controller')!r})")
-        self.clip = make_env(cfg, "all").clip
+        self.checkpoint, self.policy, steer = _load_controller(env, "steerable", checkpoint)
+        self.clip = steer.clip
         self.frame = 0
         self.low, self.high = -STEER_RANGE, STEER_RANGE
 
