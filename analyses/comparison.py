@@ -79,6 +79,29 @@ def run_rows(sweep: str | Path, metric: str = "episode_return", last: int = 3) -
     return rows
 
 
+RUN_TABLE_COLUMNS = ["group", "seed", "status", "env_steps", "learner_steps", "wall_minutes", "final",
+                     "last_episode_length", "last_task_measure", "shared_from"]
+
+
+def run_table(sweep: str | Path, metric: str = "episode_return", last: int = 3) -> pd.DataFrame:
+    """Every run the sweep's index lists, one row each in grid order, so that what is still to
+    run shows beside what ran: `run_rows`' numbers (wall time in minutes) where the run has a
+    metric log, blanks where it has none (pending), and the sweep a shared run came from."""
+    sweep = Path(sweep)
+    index = json.loads((sweep / "index.json").read_text())
+    have = {r["run"]: r for r in run_rows(sweep, metric, last)}
+    rows = []
+    for r in index["runs"]:
+        got = have.get(r["name"], {})
+        wall = got.get("wall_seconds")
+        rows.append({"group": r["label"], "seed": r.get("seed"), "status": r.get("status", "finished" if got else "pending"),
+                     "env_steps": got.get("env_steps"), "learner_steps": got.get("learner_steps"),
+                     "wall_minutes": None if wall is None else round(wall / 60.0, 1), "final": got.get("final"),
+                     "last_episode_length": got.get("last_episode_length"),
+                     "last_task_measure": got.get("last_task_measure"), "shared_from": r.get("shared_from", "")})
+    return pd.DataFrame(rows, columns=RUN_TABLE_COLUMNS)
+
+
 def _bootstrap(scores: np.ndarray, seed: int):
     """rliable's stratified bootstrap over runs, built on arch ≥ 8 (which names its random
     generator `seed`; rliable 1.2 still passes it as `random_state`)."""

@@ -72,9 +72,17 @@ def test_transitions_query_keys_ablations_compare_pages(runs_dir):
     at = _app(runs_dir, "query_keys")
     assert _charts(at) >= 1 and at.metric[0].value.endswith("/61")
     at = _app(runs_dir, "ablations")
-    assert _charts(at) >= 1
+    assert _charts(at) >= 1 and set(at.dataframe[0].value["group"]) == {"fragments", "steerable"}
+    runs = at.dataframe[1].value  # every run of the index, seed by seed
+    assert sorted(zip(runs["group"], runs["seed"])) == [("fragments", 0), ("fragments", 1), ("steerable", 0),
+                                                        ("steerable", 1)]
+    from analyses.comparison import run_rows
+    logged = {(r["group"], r["seed"]): r["env_steps"] for r in run_rows(runs_dir / "sweeps" / "tiny")}
+    assert set(runs["status"]) == {"finished"}
+    assert {(g, s): e for g, s, e in zip(runs["group"], runs["seed"], runs["env_steps"])} == logged
     at = _app(runs_dir, "compare")
     assert _charts(at) >= 1 and set(at.dataframe[0].value["group"]) == {"fragments", "steerable"}
+    assert len(at.dataframe[1].value) == 4
 
 
 def _shows_reference_poses(at):

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from analyses.comparison import curves, final_scores, iqm_table, run_rows, sweep_groups
+from analyses.comparison import curves, final_scores, iqm_table, run_rows, run_table, sweep_groups
 
 
 def _fake_sweep(root, finals):
@@ -63,3 +63,15 @@ def test_run_rows_read_each_runs_end(tmp_path):
     log.write_text(log.read_text() + json.dumps({"learner_steps": 1200, "env_steps": 300, "episode_return": 2.0,
                                                  "wall_seconds": 42.0}) + "\n")
     assert {r["run"]: r for r in run_rows(tmp_path)}["a-seed1"]["wall_seconds"] == 42.0
+
+
+def test_run_table_lists_every_indexed_run_pending_ones_blank(tmp_path):
+    _fake_sweep(tmp_path, {"a": [1.0, 2.0]})
+    idx = json.loads((tmp_path / "index.json").read_text())
+    idx["runs"][0].update(result={"wall_seconds": 90.0}, shared_from="other/a-seed0")
+    idx["runs"].append({"name": "a-seed2", "folder": "a-seed2", "label": "a", "seed": 2, "status": "pending"})
+    (tmp_path / "index.json").write_text(json.dumps(idx))
+    t = run_table(tmp_path, last=1)
+    assert list(t["seed"]) == [0, 1, 2] and list(t["status"]) == ["finished", "finished", "pending"]
+    assert t["final"].iloc[1] == 2.0 and np.isnan(t["final"].iloc[2])  # seed 1's last window: 2.0 · 1000 / 1000
+    assert t["wall_minutes"].iloc[0] == 1.5 and t["shared_from"].iloc[0] == "other/a-seed0"

@@ -4,7 +4,7 @@ import altair as alt
 import streamlit as st
 
 from analyses.catalog import stamp, sweep_folders
-from analyses.comparison import curves, final_scores, iqm_table, sweep_groups
+from analyses.comparison import curves, final_scores, iqm_table, run_table, sweep_groups
 
 st.title("Compare")
 sweeps = sweep_folders(st.session_state["runs_dir"])
@@ -17,10 +17,10 @@ name = st.selectbox("sweep", list(sweeps))
 @st.cache_data(max_entries=16, persist="disk")
 def compute(folder: str, key: tuple):
     g = sweep_groups(folder)
-    return curves(g, "episode_return", "learner_steps"), iqm_table(final_scores(g))
+    return curves(g, "episode_return", "learner_steps"), iqm_table(final_scores(g)), run_table(folder)
 
 
-df, iqm = compute(str(sweeps[name]), stamp(sweeps[name] / "index.json"))
+df, iqm, runs = compute(str(sweeps[name]), stamp(sweeps[name] / "index.json"))
 if df.empty:
     st.warning("The sweep's runs have no metrics yet.")
     st.stop()
@@ -30,3 +30,5 @@ st.altair_chart(alt.Chart(df).mark_area(opacity=0.2).encode(x="learner_steps:Q",
                                                    color="group:N"), width="stretch")
 st.subheader("final episode return: IQM over seeds, 95 % stratified bootstrap CI (rliable)")
 st.dataframe(iqm, hide_index=True)
+st.subheader("runs, seed by seed (pending: not run yet)")
+st.dataframe(runs, hide_index=True)
