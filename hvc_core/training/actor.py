@@ -52,6 +52,9 @@ class Actor:
             self.version = version
             self.pulls += 1
 
+    def close(self) -> None:
+        """Nothing to release: a tracking env holds no renderer (the pools call it on every actor)."""
+
     def collect(self, n: int) -> dict:
         """Run until n trajectories are written; returns them with finished-episode stats."""
         t0 = time.perf_counter()

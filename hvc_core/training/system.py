@@ -61,8 +61,7 @@ class SerialPool:
 
     def close(self):
         for a in self.actors:
-            if hasattr(a, "close"):
-                a.close()
+            a.close()
 
 
 class RayClusterError(ConnectionError):
