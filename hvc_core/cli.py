@@ -23,18 +23,23 @@ def _print_table(rows: list[dict], cols: list[str]) -> None:
         print("  ".join(str(r.get(c, "")).ljust(widths[c]) for c in cols))
 
 
-# --- bench ---------------------------------------------------------------------------------
-def _print_result(res: dict, as_json: bool) -> None:
+def print_result(res: dict, as_json: bool, width: int = 34, digits: int | None = 3) -> None:
+    """A command's result: indented JSON with --json, else one `key value` line per field
+    (floats to `digits` places; None prints them as they are)."""
     if as_json:
         print(json.dumps(res, indent=2))
     else:
         for k, v in res.items():
-            print(f"{k:34s} {v:.3f}" if isinstance(v, float) else f"{k:34s} {v}")
+            print(f"{k:<{width}} {v:.{digits}f}" if isinstance(v, float) and digits is not None
+                  else f"{k:<{width}} {v}")
+
+
+# --- bench ---------------------------------------------------------------------------------
 
 
 def cmd_bench_env(args) -> int:
     from hvc_core.bench.env_bench import bench_env
-    _print_result(bench_env(steps=args.steps, vision_steps=args.vision_steps, seed=args.seed), args.json)
+    print_result(bench_env(steps=args.steps, vision_steps=args.vision_steps, seed=args.seed), args.json)
     return 0
 
 
@@ -112,14 +117,14 @@ def cmd_bench_refine(args) -> int:
     if not (ZOO_DIR / f"{args.skill}.pt").is_file():
         raise CliError(f"--skill {args.skill}: no such shipped skill in {ZOO_DIR} "
                        f"(shipped: {', '.join(name for name, _ in zoo_entries())})")
-    _print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations,
+    print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations,
                                objective=args.objective, horizon=args.horizon), args.json)
     return 0
 
 
 def cmd_bench_train(args) -> int:
     from hvc_core.bench.train_bench import bench_train
-    _print_result(bench_train(ray_seconds=args.ray_seconds), args.json)
+    print_result(bench_train(ray_seconds=args.ray_seconds), args.json)
     return 0
 
 
@@ -169,12 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     bref.add_argument("--json", action="store_true")
     bref.set_defaults(func=cmd_bench_refine)
     from hvc_core.cli_tasks import add_parsers as add_task_parsers
-    add_task_parsers(sub, bsub, CliError)
+    add_task_parsers(sub, bsub)
     from hvc_core.cli_highlevel import add_bench_parser, add_parsers as add_highlevel_parsers
-    add_highlevel_parsers(sub, CliError)
+    add_highlevel_parsers(sub)
     add_bench_parser(bsub)
     from hvc_core.cli_analyses import add_parsers as add_analyse_parsers
-    add_analyse_parsers(sub, CliError)
+    add_analyse_parsers(sub)
     return p
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from analyses.images import heatmap, scatter, upscale, write_png
+from hvc_core.cli import CliError
 
 ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison", "switches",
             "switch", "occlusion")
@@ -209,7 +210,7 @@ def _sweep_analysis(name: str, folders: list[str], out: Path | None) -> dict:
     return {"sweeps": res}
 
 
-def _switch_analysis(args, out: Path | None, CliError) -> dict:
+def _switch_analysis(args, out: Path | None) -> dict:
     """`switches`: survival matrix by skill pair (+ heatmaps); `switch S D`: one switch (+ video)."""
     from analyses import switches as W
     from hvc_core.skills.fragments import load_fragments
@@ -249,82 +250,79 @@ def _switch_analysis(args, out: Path | None, CliError) -> dict:
     return r
 
 
-def make_command(CliError):
-    def cmd_analyse(args) -> int:
-        from analyses.records_io import load_records, provenance
-        from analyses.saliency import METHODS, TARGETS
-        if args.name not in ANALYSES:
-            raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
-        given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None
-                 and not (args.name == "occlusion" and o in OCCLUSION_OPTIONS)]
-        if args.name not in SWITCH_ANALYSES and given:
-            raise CliError(f"{', '.join(given)}: for the switches and switch analyses")
-        if args.name != "occlusion" and args.fraction is not None:
-            raise CliError("--fraction is for the occlusion analysis")
-        if args.fraction is not None and not 0 < args.fraction <= 1:
-            raise CliError(f"--fraction must be in (0, 1], got {args.fraction}")
-        if args.name in SWITCH_ANALYSES:
-            return _cmd_switch(args, CliError)
-        if not args.inputs:
-            raise CliError(f"hvc analyse {args.name}: give run folders or record files")
-        if args.name != "saliency" and (args.method != "gradient" or args.target != "actor"):
-            raise CliError("--method and --target are for the saliency analysis")
-        if args.method not in METHODS:
-            raise CliError(f"--method {args.method}: unknown (valid: {', '.join(METHODS)})")
-        if args.target not in TARGETS:
-            raise CliError(f"--target {args.target}: unknown (valid: {', '.join(TARGETS)})")
-        if not 0 < args.clip_percentile <= 100:
-            raise CliError(f"--clip-percentile must be in (0, 100], got {args.clip_percentile}")
-        out = Path(args.out) if args.out else None
-        if out is not None and out.exists() and not out.is_dir():
-            raise CliError(f"--out {out}: exists and is not a folder")
-        if args.name in SWEEP_ANALYSES:
-            try:
-                if out is not None:
-                    out.mkdir(parents=True, exist_ok=True)
-                result = _sweep_analysis(args.name, args.inputs, out)
-            except (ValueError, FileNotFoundError, KeyError) as e:
-                raise CliError(str(e).strip("'\"")) from None
-            from analyses.records_io import git_commit
-            summary = _jsonable({"analysis": args.name, "provenance": {"commit": git_commit(), "sweeps": args.inputs},
-                                 **result})
-            if out is not None:
-                (out / "summary.json").write_text(json.dumps(summary, indent=2))
-            print(json.dumps(summary, indent=2) if args.json else
-                  f"{args.name}: {len(result['sweeps'])} sweep(s)" + (f"; figures in {out}" if out else ""))
-            return 0
+def cmd_analyse(args) -> int:
+    from analyses.records_io import load_records, provenance
+    from analyses.saliency import METHODS, TARGETS
+    if args.name not in ANALYSES:
+        raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
+    given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None
+             and not (args.name == "occlusion" and o in OCCLUSION_OPTIONS)]
+    if args.name not in SWITCH_ANALYSES and given:
+        raise CliError(f"{', '.join(given)}: for the switches and switch analyses")
+    if args.name != "occlusion" and args.fraction is not None:
+        raise CliError("--fraction is for the occlusion analysis")
+    if args.fraction is not None and not 0 < args.fraction <= 1:
+        raise CliError(f"--fraction must be in (0, 1], got {args.fraction}")
+    if args.name in SWITCH_ANALYSES:
+        return _cmd_switch(args)
+    if not args.inputs:
+        raise CliError(f"hvc analyse {args.name}: give run folders or record files")
+    if args.name != "saliency" and (args.method != "gradient" or args.target != "actor"):
+        raise CliError("--method and --target are for the saliency analysis")
+    if args.method not in METHODS:
+        raise CliError(f"--method {args.method}: unknown (valid: {', '.join(METHODS)})")
+    if args.target not in TARGETS:
+        raise CliError(f"--target {args.target}: unknown (valid: {', '.join(TARGETS)})")
+    if not 0 < args.clip_percentile <= 100:
+        raise CliError(f"--clip-percentile must be in (0, 100], got {args.clip_percentile}")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a folder")
+    if args.name in SWEEP_ANALYSES:
         try:
-            records = load_records(args.inputs)
             if out is not None:
                 out.mkdir(parents=True, exist_ok=True)
-            result = RUNNERS[args.name](records, args, out)
+            result = _sweep_analysis(args.name, args.inputs, out)
         except (ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e).strip("'\"")) from None
-        summary = _jsonable({"analysis": args.name, "provenance": provenance(records), **result})
+        from analyses.records_io import git_commit
+        summary = _jsonable({"analysis": args.name, "provenance": {"commit": git_commit(), "sweeps": args.inputs},
+                             **result})
         if out is not None:
-            from hvc_core.io import atomic_path
-            with atomic_path(out / "summary.json") as tmp:
-                Path(tmp).write_text(json.dumps(summary, indent=2))
-        if args.json:
-            print(json.dumps(summary, indent=2))
-        else:
-            prov = summary["provenance"]
-            print(f"{args.name}: {prov['episodes']} episodes from {len(prov['runs'])} run(s), commit {prov['commit'][:12]}")
-            for k, v in summary.items():
-                if k not in ("analysis", "provenance") and not isinstance(v, (list, dict)):
-                    print(f"  {k:<24} {v}")
-            for row in summary.get("conditions", []) if args.name == "occlusion" else ():
-                print(f"  {row['condition']:<8} mean return {row['mean_return']:.3f}, decisions changed "
-                      f"{row['changed']}/{row['compared']}, mean |Δreturn| {row['mean_abs_return_change']:.3f}, "
-                      f"mean log π drop {row['mean_logp_drop']:.4f}")
-            if out is not None:
-                print(f"  figures and summary.json in {out}")
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2) if args.json else
+              f"{args.name}: {len(result['sweeps'])} sweep(s)" + (f"; figures in {out}" if out else ""))
         return 0
+    try:
+        records = load_records(args.inputs)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        result = RUNNERS[args.name](records, args, out)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise CliError(str(e).strip("'\"")) from None
+    summary = _jsonable({"analysis": args.name, "provenance": provenance(records), **result})
+    if out is not None:
+        from hvc_core.io import atomic_path
+        with atomic_path(out / "summary.json") as tmp:
+            Path(tmp).write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        prov = summary["provenance"]
+        print(f"{args.name}: {prov['episodes']} episodes from {len(prov['runs'])} run(s), commit {prov['commit'][:12]}")
+        for k, v in summary.items():
+            if k not in ("analysis", "provenance") and not isinstance(v, (list, dict)):
+                print(f"  {k:<24} {v}")
+        for row in summary.get("conditions", []) if args.name == "occlusion" else ():
+            print(f"  {row['condition']:<8} mean return {row['mean_return']:.3f}, decisions changed "
+                  f"{row['changed']}/{row['compared']}, mean |Δreturn| {row['mean_abs_return_change']:.3f}, "
+                  f"mean log π drop {row['mean_logp_drop']:.4f}")
+        if out is not None:
+            print(f"  figures and summary.json in {out}")
+    return 0
 
-    return cmd_analyse
 
-
-def _cmd_switch(args, CliError) -> int:
+def _cmd_switch(args) -> int:
     if args.method != "gradient" or args.target != "actor":
         raise CliError("--method and --target are for the saliency analysis")
     out = Path(args.out) if args.out else None
@@ -333,7 +331,7 @@ def _cmd_switch(args, CliError) -> int:
     try:
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-        result = _switch_analysis(args, out, CliError)
+        result = _switch_analysis(args, out)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise CliError(str(e).strip("'\"")) from None
     summary = _jsonable({"analysis": args.name, **result})
@@ -362,7 +360,7 @@ def _cmd_switch(args, CliError) -> int:
     return 0
 
 
-def add_parsers(sub, CliError) -> None:
+def add_parsers(sub) -> None:
     a = sub.add_parser("analyse", help="analyses of evaluation records: " + " | ".join(ANALYSES))
     a.add_argument("name", help=" | ".join(ANALYSES))
     a.add_argument("inputs", nargs="*", help="run folders (all of <run>/episodes/*.h5) or record files; "
@@ -383,4 +381,4 @@ def add_parsers(sub, CliError) -> None:
     a.add_argument("--seed", type=int, default=None, help="switches, switch, occlusion: seed (default 0)")
     a.add_argument("--fraction", type=float, default=None,
                    help="occlusion: share of each decision frame's pixels occluded (default 0.1)")
-    a.set_defaults(func=make_command(CliError))
+    a.set_defaults(func=cmd_analyse)

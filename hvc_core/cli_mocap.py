@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from hvc_core.cli import CliError, _print_table
+from hvc_core.cli import CliError, _print_table, print_result
 
 MAPPING_FORMAT = """\
 A mapping file has one 'bvh_joint humanoid_body' pair per line ('#' starts a comment). The
@@ -174,11 +174,7 @@ def cmd_mocap_show(args) -> int:
         from hvc_core.mocap.playback import playback_frames, write_video
         write_video(args.video, playback_frames(clip, loops=args.loops), clip.frame_rate)
         info["video"] = str(args.video)
-    if args.json:
-        print(json.dumps(info, indent=2))
-    else:
-        for k, v in info.items():
-            print(f"{k:22s} {v}")
+    print_result(info, args.json, width=22, digits=None)
     return 0
 
 

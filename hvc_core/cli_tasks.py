@@ -4,8 +4,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from hvc_core.cli import CliError, print_result
 
-def _check_names(args, CliError) -> None:
+
+def _check_names(args) -> None:
     from hvc_core.highlevel.controllers import CONTROLLERS
     from hvc_core.tasks import TASK_NAMES
     if args.task not in TASK_NAMES:
@@ -42,44 +44,36 @@ def cmd_tasks_list(args) -> int:
     return 0
 
 
-def make_cmd_tasks_play(CliError):
-    def cmd_tasks_play(args) -> int:
-        from hvc_core.highlevel.controllers import ActionError
-        from hvc_core.highlevel.play import play
-        _check_names(args, CliError)
-        try:
-            out = play(args.task, args.controller, episodes=args.episodes, seed=args.seed, fragments=args.fragments,
-                       video=args.video, progress=not args.json)
-        except (ValueError, KeyError, FileNotFoundError, ActionError) as e:
-            raise CliError(str(e).strip("'\"")) from None
-        if args.json:
-            print(json.dumps(out, indent=2))
-        else:
-            for k, v in out.items():
-                print(f"{k:<24} {v}")
-        return 0
-    return cmd_tasks_play
+def cmd_tasks_play(args) -> int:
+    from hvc_core.highlevel.controllers import ActionError
+    from hvc_core.highlevel.play import play
+    _check_names(args)
+    try:
+        out = play(args.task, args.controller, episodes=args.episodes, seed=args.seed, fragments=args.fragments,
+                   video=args.video, progress=not args.json)
+    except (ValueError, KeyError, FileNotFoundError, ActionError) as e:
+        raise CliError(str(e).strip("'\"")) from None
+    print_result(out, args.json, width=24, digits=None)
+    return 0
 
 
-def make_cmd_tasks_floors(CliError):
-    def cmd_tasks_floors(args) -> int:
-        """Every task × controller with a random high level: the table of random floors."""
-        from hvc_core.highlevel.controllers import CONTROLLERS
-        from hvc_core.highlevel.play import play
-        from hvc_core.io import write_json_atomic
-        from hvc_core.tasks import TASK_NAMES
-        if args.episodes < 1:
-            raise CliError(f"--episodes must be at least 1, got {args.episodes}")
-        rows = [play(t, c, episodes=args.episodes, seed=args.seed, progress=not args.json)
-                for t in TASK_NAMES for c in CONTROLLERS]
-        out = {"policy": "random", "episodes": args.episodes, "seed": args.seed, "rows": rows}
-        if args.out:
-            write_json_atomic(args.out, out)
-        print(json.dumps(out, indent=2) if args.json else "\n".join(
-            f"{r['task']:<22} {r['controller']:<11} {r['mean_return']:8.2f}  [{r['return_ci95'][0]:.2f}, "
-            f"{r['return_ci95'][1]:.2f}]" for r in rows))
-        return 0
-    return cmd_tasks_floors
+def cmd_tasks_floors(args) -> int:
+    """Every task × controller with a random high level: the table of random floors."""
+    from hvc_core.highlevel.controllers import CONTROLLERS
+    from hvc_core.highlevel.play import play
+    from hvc_core.io import write_json_atomic
+    from hvc_core.tasks import TASK_NAMES
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+    rows = [play(t, c, episodes=args.episodes, seed=args.seed, progress=not args.json)
+            for t in TASK_NAMES for c in CONTROLLERS]
+    out = {"policy": "random", "episodes": args.episodes, "seed": args.seed, "rows": rows}
+    if args.out:
+        write_json_atomic(args.out, out)
+    print(json.dumps(out, indent=2) if args.json else "\n".join(
+        f"{r['task']:<22} {r['controller']:<11} {r['mean_return']:8.2f}  [{r['return_ci95'][0]:.2f}, "
+        f"{r['return_ci95'][1]:.2f}]" for r in rows))
+    return 0
 
 
 def cmd_bench_tasks(args) -> int:
@@ -94,7 +88,7 @@ def cmd_bench_tasks(args) -> int:
     return 0
 
 
-def add_parsers(sub, bsub, CliError) -> None:
+def add_parsers(sub, bsub) -> None:
     """`hvc tasks list|play` under `sub`, `hvc bench tasks` under `bsub`."""
     from hvc_core.highlevel.controllers import CONTROLLERS
     tasks = sub.add_parser("tasks", help="the paper's five tasks: list them, watch a random high level play them")
@@ -111,13 +105,13 @@ def add_parsers(sub, bsub, CliError) -> None:
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--video", default=None, help="mp4 of the first episodes (up to 300 steps): third-person | egocentric")
     tp.add_argument("--json", action="store_true")
-    tp.set_defaults(func=make_cmd_tasks_play(CliError))
+    tp.set_defaults(func=cmd_tasks_play)
     tf = tsub.add_parser("floors", help="random floors of every task x controller (hvc tasks play for each)")
     tf.add_argument("--episodes", type=int, default=50)
     tf.add_argument("--seed", type=int, default=0)
     tf.add_argument("--out", default=None, help="write the table as JSON (e.g. hvc_core/data/floors.json)")
     tf.add_argument("--json", action="store_true")
-    tf.set_defaults(func=make_cmd_tasks_floors(CliError))
+    tf.set_defaults(func=cmd_tasks_floors)
     bt = bsub.add_parser("tasks", help="control steps/s of every task on hvc vs dm_control, same policy, resets included")
     bt.add_argument("--steps", type=int, default=600, help="control steps per proprioceptive row")
     bt.add_argument("--vision-steps", type=int, default=150, help="control steps per vision row (dm_control side)")
