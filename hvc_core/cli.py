@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     app.add_argument("--address", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 exposes it)")
     app.set_defaults(func=cmd_app)
 
-    demo = sub.add_parser("demo", help="main job on the shipped defaults: clip table and env benchmark")
+    demo = sub.add_parser("demo", help="main job on the shipped defaults: skills, fragments, agents, recorded episodes, analyses, report")
     demo.add_argument("--steps", type=int, default=1000)
     demo.add_argument("--vision-steps", type=int, default=100)
     demo.add_argument("--episodes", type=int, default=5, help="evaluation episodes per shipped skill")
