@@ -1,7 +1,8 @@
 """Screenshots of every dashboard page in headless Chromium (Playwright with Debian's
 /usr/bin/chromium): `python -m analyses.screenshots --runs runs --out docs/screenshots`.
 Pages with heavy work on request (Episodes' video, Saliency, 3-D) get their button pressed
-first, so the shot shows the result."""
+first, so the shot shows the result. Each page's first view is timed, from the request to
+its chart, image or table shown with the app idle (before any button is pressed)."""
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def take(runs: str | Path, out: str | Path, chromium: str = "/usr/bin/chromium") -> list[Path]:
+IDLE = "() => document.querySelector(\"[data-testid='stStatusWidgetRunningIcon']\") === null"
+
+
+def take(runs: str | Path, out: str | Path, chromium: str = "/usr/bin/chromium") -> list[tuple[Path, float]]:
+    """(screenshot, seconds to the page's first view) for every page."""
     from playwright.sync_api import sync_playwright
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,8 +51,11 @@ def take(runs: str | Path, out: str | Path, chromium: str = "/usr/bin/chromium")
             browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1280, "height": 1000})
             for url, name, button in PAGES:
+                t0 = time.perf_counter()
                 page.goto(f"http://127.0.0.1:{port}/{url}")
                 page.wait_for_selector(SHOWN + (", [data-testid='stButton']" if button else ""), timeout=180_000)
+                page.wait_for_function(IDLE, timeout=180_000)
+                first_view = time.perf_counter() - t0
                 if button and page.get_by_role("button", name=button).count():
                     page.get_by_role("button", name=button).click()
                     page.wait_for_selector("video, [data-testid='stImage']", timeout=300_000)
@@ -56,7 +64,7 @@ def take(runs: str | Path, out: str | Path, chromium: str = "/usr/bin/chromium")
                     raise RuntimeError(f"page {name}: an exception is shown")
                 path = out / f"{name}.png"
                 page.screenshot(path=str(path), full_page=True)
-                shots.append(path)
+                shots.append((path, first_view))
             browser.close()
     finally:
         proc.terminate()
@@ -69,8 +77,8 @@ def main() -> int:
     ap.add_argument("--runs", default="runs")
     ap.add_argument("--out", default="docs/screenshots")
     args = ap.parse_args()
-    for p in take(args.runs, args.out):
-        print(p)
+    for path, seconds in take(args.runs, args.out):
+        print(f"{path}  first view {seconds:.1f} s")
     return 0
 
 
