@@ -35,8 +35,6 @@ def print_result(res: dict, as_json: bool, width: int = 34, digits: int | None =
 
 
 # --- bench ---------------------------------------------------------------------------------
-
-
 def cmd_bench_env(args) -> int:
     from hvc_core.bench.env_bench import bench_env
     print_result(bench_env(steps=args.steps, vision_steps=args.vision_steps, seed=args.seed), args.json)
@@ -118,7 +116,7 @@ def cmd_bench_refine(args) -> int:
         raise CliError(f"--skill {args.skill}: no such shipped skill in {ZOO_DIR} "
                        f"(shipped: {', '.join(name for name, _ in zoo_entries())})")
     print_result(bench_refine(skill=args.skill, states=args.states, search_iterations=args.search_iterations,
-                               objective=args.objective, horizon=args.horizon), args.json)
+                              objective=args.objective, horizon=args.horizon), args.json)
     return 0
 
 

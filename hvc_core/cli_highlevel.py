@@ -50,6 +50,7 @@ def cmd_train_hl(args) -> int:
           f"{res['episodes']} episodes, {res['wall_seconds']:.0f} s")
     return 0
 
+
 def cmd_eval_hl(args) -> int:
     from hvc_core.highlevel.evaluate import AGENTS_DIR, evaluate, evaluate_zoo
     from hvc_core.runs.checkpoint import CheckpointError
