@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from hvc_core.runs.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint
+from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint,
+                                     read_counters, replay_path)
 from hvc_core.skills.learner import LearnerConfig
 from hvc_core.skills.build import SkillConfig, load_policy
 from hvc_core.skills.tracker import SkillTrainer
@@ -64,7 +65,31 @@ def test_last_k_checkpoints_kept(tmp_path):
                       progress=False)
     tr.train()
     tr.close()
-    assert len(list_checkpoints(tmp_path / "run")) == 2
+    kept = list_checkpoints(tmp_path / "run")
+    assert len(kept) == 2
+    # one replay, the newest checkpoint's, in its own file; the checkpoints themselves hold none
+    assert sorted((tmp_path / "run" / "checkpoints").glob("replay_*.pt")) == [replay_path(kept[-1])]
+    assert all("replay" not in torch.load(p, weights_only=True) for p in kept)
+    assert "replay" not in load_checkpoint(kept[-1])
+    assert int(load_checkpoint(kept[-1], replay=True)["replay"]["size"]) > 0
+    assert "replay" not in load_checkpoint(kept[0], replay=True)  # older checkpoints: their replay is gone
+
+
+def test_unreadable_replay_resumes_with_an_empty_one(tmp_path):
+    """A damaged replay file costs the replay, never the checkpoint: resume warns and goes on."""
+    run = tmp_path / "run"
+    tr = SkillTrainer(_cfg(steps=300), run, serial=True, progress=False)
+    tr.train()
+    tr.close()
+    last = list_checkpoints(run)[-1]
+    replay_path(last).write_bytes(b"not a torch file")
+    (run / "checkpoints" / ".replay_000000000300.abc.tmp.pt").write_bytes(b"partial")  # a killed write
+    with pytest.warns(UserWarning, match="replay not readable"):
+        tr = SkillTrainer(_cfg(steps=600), run, resume=True, serial=True, progress=False)
+    assert tr.counters["env_steps"] == read_counters(load_checkpoint(last)["counters"])["env_steps"]
+    assert tr.system.replay.size == 0
+    assert not list((run / "checkpoints").glob(".*.tmp.pt"))
+    tr.close()
 
 
 def test_resume_continues_and_refuses_other_config(tmp_path):
@@ -72,7 +97,7 @@ def test_resume_continues_and_refuses_other_config(tmp_path):
     tr = SkillTrainer(_cfg(steps=300), run, serial=True, progress=False)
     tr.train()
     tr.close()
-    before = load_checkpoint(list_checkpoints(run)[-1])
+    before = load_checkpoint(list_checkpoints(run)[-1], replay=True)
     with pytest.raises(CheckpointError, match="already has checkpoints"):
         SkillTrainer(_cfg(steps=600), run, serial=True, progress=False)
     tr = SkillTrainer(_cfg(steps=600), run, resume=True, serial=True, progress=False)
@@ -180,7 +205,7 @@ def test_sigkill_while_writing_leaves_last_good_checkpoint_and_resume_continues(
         while time.time() < deadline:
             if ckdir.is_dir():
                 names = os.listdir(ckdir)
-                done = [n for n in names if n.endswith(".pt") and not n.startswith(".")]
+                done = [n for n in names if n.startswith("ckpt_") and n.endswith(".pt")]
                 if done and any(n.startswith(".") for n in names):
                     proc.send_signal(signal.SIGKILL)  # a temp file is being written right now
                     killed_mid_write = True

@@ -23,6 +23,7 @@ from hvc_core.highlevel.learner import HLLearner
 from hvc_core.io import file_sha256, write_json_atomic
 from hvc_core.rl.replay import TrajectoryReplay
 from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
+                                      remove_partial_writes,
                                       resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.training.stopping import StopOnSignals
@@ -102,7 +103,9 @@ class HLTrainer(StopOnSignals):
                  ray_address: str | None = None, progress: bool = True):
         self.run_dir, self.progress = Path(run_dir), progress
         cfg = with_library(cfg)
-        existing = latest_checkpoint(self.run_dir) if resume else None
+        existing = latest_checkpoint(self.run_dir, replay=True) if resume else None
+        if resume:
+            remove_partial_writes(self.run_dir)
         ck_dir = self.run_dir / "checkpoints"
         if not resume and ck_dir.exists() and any(ck_dir.iterdir()):
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")

@@ -12,6 +12,7 @@ import torch
 
 from hvc_core.io import write_json_atomic
 from hvc_core.runs.checkpoint import (CheckpointError, latest_checkpoint, load_checkpoint, read_counters,
+                                     remove_partial_writes,
                                      resolve_checkpoint, save_checkpoint)
 from hvc_core.runs.metrics import POSITIONS_KEY, MetricsWriter, positions, resume_point
 from hvc_core.skills.build import (SkillConfig, _PolicyFactory, config_differences, config_from_dict, config_to_dict,
@@ -50,10 +51,9 @@ class SkillTrainer(StopOnSignals):
             raise ValueError(f"distill.experts is for the switching controller, not {cfg.controller!r}")
         self.cfg_dict = config_to_dict(cfg)
         self.progress = progress
-        existing = latest_checkpoint(self.run_dir) if resume else None
-        if resume:  # a process killed mid-write leaves its temp file behind; the rename never happened
-            for stale in (self.run_dir / "checkpoints").glob(".ckpt_*.tmp.pt"):
-                stale.unlink()
+        existing = latest_checkpoint(self.run_dir, replay=True) if resume else None
+        if resume:
+            remove_partial_writes(self.run_dir)
         if not resume and (self.run_dir / "checkpoints").exists() and any((self.run_dir / "checkpoints").iterdir()):
             raise CheckpointError(f"{self.run_dir}: run already has checkpoints (use --resume to continue it)")
         if existing is not None:
