@@ -27,11 +27,11 @@ stamp=.venv/.hvc-setup
 want="$(cat requirements.txt pyproject.toml | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: pip install -r requirements.txt"
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -r requirements.txt
+  .venv/bin/python -m pip install -q --no-cache-dir --upgrade pip
+  .venv/bin/python -m pip install -q --no-cache-dir -r requirements.txt
   # rliable 1.2 pins arch < 8, which does not import beside pandas 3; hvc uses its metrics and
   # stratified bootstrap on arch 8 (analyses/comparison.py), so it is installed without its pins
-  .venv/bin/python -m pip install -q --no-deps rliable==1.2.0
-  .venv/bin/python -m pip install -q --no-deps -e .
+  .venv/bin/python -m pip install -q --no-cache-dir --no-deps rliable==1.2.0
+  .venv/bin/python -m pip install -q --no-cache-dir --no-deps -e .
   echo "$want" > "$stamp"
 fi
