@@ -26,7 +26,7 @@ def cmd_train_hl(args) -> int:
         raise CliError("--init-from starts a new run; --resume continues one: give one of them")
     over = dict(steps=args.steps, actors=args.actors, seed=args.seed, fragments=args.fragments,
                 init_from=args.init_from, critic_warmup=args.critic_warmup, log_every=args.log_every,
-                checkpoint_every=args.checkpoint_every, lr=args.lr, batch_size=args.batch_size)
+                checkpoint_every=args.checkpoint_every, lr=args.lr, batch_size=args.batch_size, start=args.start)
     if args.lr is not None and not args.lr > 0:
         raise CliError(f"--lr must be positive, got {args.lr}")
     cfg = preset_config(args.task, args.controller, args.preset, **over)
@@ -74,6 +74,7 @@ def cmd_eval_hl(args) -> int:
 
 def add_parsers(sub) -> None:
     from hvc_core.highlevel.config import HL_CONTROLLERS
+    from hvc_core.tasks.starts import START_KINDS
     t = sub.add_parser("train-hl", help="train a high-level agent (LSTM over vision and proprioception) on a task")
     t.add_argument("--task", required=True, help="go_to_target | walls | gaps | forage | heterogeneous_forage")
     t.add_argument("--controller", required=True, help=" | ".join(HL_CONTROLLERS))
@@ -92,6 +93,9 @@ def add_parsers(sub) -> None:
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
     t.add_argument("--batch-size", type=int, default=None, help="unrolls per learner update (default 16)")
+    t.add_argument("--start", choices=START_KINDS, default=None,
+                   help="episode start states: reference (default: the core clips), controller (the "
+                        "low-level controller's own reference, entered in phase) or upright")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_train_hl)
     e = sub.add_parser("eval-hl", help="evaluate a high-level agent; --record writes every episode (HDF5)")

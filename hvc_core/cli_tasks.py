@@ -50,7 +50,7 @@ def cmd_tasks_play(args) -> int:
     _check_names(args)
     try:
         out = play(args.task, args.controller, episodes=args.episodes, seed=args.seed, fragments=args.fragments,
-                   video=args.video, progress=not args.json)
+                   video=args.video, progress=not args.json, start=args.start)
     except (ValueError, KeyError, FileNotFoundError, ActionError) as e:
         raise CliError(str(e).strip("'\"")) from None
     print_result(out, args.json, width=24, digits=None)
@@ -91,6 +91,7 @@ def cmd_bench_tasks(args) -> int:
 def add_parsers(sub, bsub) -> None:
     """`hvc tasks list|play` under `sub`, `hvc bench tasks` under `bsub`."""
     from hvc_core.highlevel.controllers import CONTROLLERS
+    from hvc_core.tasks.starts import START_KINDS
     tasks = sub.add_parser("tasks", help="the paper's five tasks: list them, watch a random high level play them")
     tsub = tasks.add_subparsers(dest="tasks_command", required=True)
     tl = tsub.add_parser("list", help="the tasks, their vision, time limit, measure and controllers")
@@ -104,6 +105,8 @@ def add_parsers(sub, bsub) -> None:
     tp.add_argument("--episodes", type=int, default=10)
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--video", default=None, help="mp4 of the first episodes (up to 300 steps): third-person | egocentric")
+    tp.add_argument("--start", choices=START_KINDS, default="reference",
+                    help="start states: reference (the core clips), controller (the controller's own, in phase), upright")
     tp.add_argument("--json", action="store_true")
     tp.set_defaults(func=cmd_tasks_play)
     tf = tsub.add_parser("floors", help="random floors of every task x controller (hvc tasks play for each)")

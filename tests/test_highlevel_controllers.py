@@ -66,6 +66,43 @@ def test_steerable_holds_u_for_a_cycle_and_refuses_out_of_range(gtt):
     assert d.steps == dec.clip.num_frames or d.done
 
 
+def test_controller_starts_are_frames_of_the_controllers_own_reference_entered_in_phase():
+    """`start="controller"`: the start pose is a frame of the controller's own reference and
+    the controller enters it there, so the steerable run cycle (which falls within its first
+    cycle from most core-clip poses) runs on from its start."""
+    from hvc_core.tasks import TaskEnv, make_task
+    env = TaskEnv(make_task("go_to_target"), start="controller", seed=0)
+    steer = make_controller("steerable", env)
+    root = env.sim.humanoid.joint_qpos
+    lengths = []
+    for seed in range(3):
+        steer.reset(seed)
+        name, k = env.starts.last
+        assert name == steer.clip.id and steer.frame == k
+        # the joints are those of frame k of the gait cycle (the root is moved to the spawn)
+        np.testing.assert_allclose(env.data.qpos[root], steer.clip.qpos[k, 7:], atol=1e-9)
+        n = 0
+        while n < 150:
+            d = steer.step([0.0])
+            n += d.steps
+            if d.done:
+                break
+        lengths.append(n if not d.terminated else -n)
+    assert all(n >= 150 for n in lengths), lengths
+
+    env = TaskEnv(make_task("go_to_target"), start="controller", seed=0)
+    sw = make_controller("switching", env)
+    seen = set()
+    for seed in range(12):
+        sw.reset(seed)
+        name, k = env.starts.last
+        seen.add(name)
+        assert sw.current == name and sw.frame == k
+        assert k < sw.segments[name].num_frames - (0 if sw.segments[name].cyclic else 1)
+        np.testing.assert_allclose(env.data.qpos[root], sw.segments[name].qpos[k, 7:], atol=1e-9)
+    assert len(seen) > 1  # drawn across the behaviours
+
+
 def test_end_to_end_and_ball_are_one_step_per_decision():
     env = make_task_env("go_to_target", seed=0)
     dec = make_controller("end_to_end", env)

@@ -179,6 +179,7 @@ class FragmentsController(DecisionEnv):
                 raise ValueError(f"{path}: skill {row['skill']!r} observes {skill.obs_size} numbers, the "
                                  f"humanoid of this task gives {proprio} + 1 (cut for another body)")
             self.skills[row["skill"]] = skill
+        env.starts.use_reference([(sk.clip.id, sk.clip.qpos, sk.clip.qvel) for sk in self.skills.values()])
 
     @property
     def num_actions(self) -> int:
@@ -221,6 +222,10 @@ class SwitchingController(DecisionEnv):
             raise ValueError(f"start behaviour {start_behaviour!r} is not one of {self.behaviours}")
         self.start_behaviour = start_behaviour
         self.current, self.frame = self.behaviours[0], 0
+        # frames a behaviour can be entered at (a segment that does not loop: all but its last)
+        enter = {b: slice(None) if seg.cyclic else slice(0, seg.num_frames - 1) for b, seg in self.segments.items()}
+        env.starts.use_reference([(b, self.segments[b].qpos[enter[b]], self.segments[b].qvel[enter[b]])
+                                  for b in ([start_behaviour] if start_behaviour else self.behaviours)])
 
     @property
     def num_actions(self) -> int:
@@ -230,6 +235,9 @@ class SwitchingController(DecisionEnv):
         """The stated behaviour (or the one whose clip the start pose came from), entered at
         the start pose's frame when it came from that clip, else at its first frame."""
         clip, frame = self.env.starts.last
+        if self.env.starts.kind == "controller":  # a frame of a behaviour's segment
+            self.current, self.frame = clip, frame
+            return
         by_clip = {self.graph["behaviours"][b]: b for b in self.behaviours}
         b = self.start_behaviour or by_clip.get(clip, "stand" if "stand" in self.behaviours else self.behaviours[0])
         n = self.segments[b].num_frames
@@ -273,13 +281,15 @@ class SteerableController(DecisionEnv):
         self.clip = steer.clip
         self.frame = 0
         self.low, self.high = -STEER_RANGE, STEER_RANGE
+        env.starts.use_reference([(self.clip.id, self.clip.qpos, self.clip.qvel)])
 
     @property
     def num_actions(self) -> int:
         return 1
 
     def _start_behaviour(self):
-        self.frame = 0
+        """The gait cycle from its first frame, or (`controller` starts) from the start pose's."""
+        self.frame = self.env.starts.last[1] if self.env.starts.kind == "controller" else 0
 
     def _plan(self, action):
         u = float(np.asarray(action, float).reshape(-1)[0])

@@ -133,6 +133,7 @@ def run_episode(agent, cfg, env, dec, seed: int, record: bool = False, policy_se
            "steps": {k: np.stack(v) for k, v in steps.items()},
            "decisions": {k: np.stack(v) for k, v in decisions.items()},
            "attrs": {"task": cfg.task, "controller": cfg.controller, "body": env.body.name, "seed": seed,
+                     "start": cfg.start,
                      "return": ret, "length": n, "measure_name": env.task.measure_name, "measure": stats["measure"],
                      "terminated": terminated, "truncated": truncated,
                      "camera_intrinsics": env.camera()["intrinsics"]}}
@@ -183,7 +184,8 @@ def resimulate(record: dict) -> dict:
     from hvc_core.highlevel.controllers import make_controller, body_of
     from hvc_core.tasks import TaskEnv, make_task
     a = record["attrs"]
-    env = TaskEnv(make_task(a["task"]), body=body_of(a["controller"]), vision=False, seed=0)
+    env = TaskEnv(make_task(a["task"]), body=body_of(a["controller"]), vision=False,
+                  start=a.get("start") or "reference", seed=0)  # records before `start` was kept: reference
     name = "fragments" if a["controller"] == "query" else a["controller"]
     env.reset(int(a["seed"]))
     dec = make_controller(name, env, fragments=a.get("fragments") or None)

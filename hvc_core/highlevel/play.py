@@ -44,11 +44,11 @@ def random_action(dec, rng: np.random.Generator):
 
 
 def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragments: str | None = None,
-         video: str | Path | None = None, progress: bool = True) -> dict:
+         video: str | Path | None = None, progress: bool = True, start: str = "reference") -> dict:
     """Episodes of a random high level; returns the summary of `hvc tasks play --json`.
     The video holds the first episodes, up to `VIDEO_FRAMES` control steps."""
     t = make_task(task)
-    env = TaskEnv(t, body=body_of(controller), vision=t.vision or video is not None, seed=seed)
+    env = TaskEnv(t, body=body_of(controller), vision=t.vision or video is not None, start=start, seed=seed)
     dec = make_controller(controller, env, fragments=fragments)
     rng = np.random.default_rng(seed)
     returns, lengths, decisions, measures = [], [], [], []
@@ -81,7 +81,7 @@ def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragment
         lengths.append(n)
         decisions.append(nd)
         measures.append(env.measure())
-    out = {"task": task, "controller": controller, "policy": "random", "episodes": episodes, "seed": seed,
+    out = {"task": task, "controller": controller, "policy": "random", "start": start, "episodes": episodes, "seed": seed,
            "mean_return": float(np.mean(returns)), "return_ci95": bootstrap_ci(returns, seed=seed),
            "mean_length": float(np.mean(lengths)), "decisions_per_episode": float(np.mean(decisions)),
            t.measure_name: float(np.mean(measures))}

@@ -3,15 +3,19 @@
 hvc's default for the humanoid is the paper's: a random frame (pose and velocity) of a
 subset of the reference data, by default the four clips the core skills track (stand
 77_02, run 09_04, left turn 16_41, right turn 16_49), placed at the task's spawn point and
-turned to its spawn heading. `upright` is dm_control's `UprightInitializer` (the walker's
-declared upright pose at rest), used by the parity tests. The ball always starts at rest.
+turned to its spawn heading. `controller` draws instead from the reference of the low-level
+controller that drives the body (the steerable controller's gait cycle, the switching
+controller's behaviour segments, the fragment library's clips), which the controller then
+enters in phase; a controller without a reference of its own (end-to-end) keeps the default
+clips. `upright` is dm_control's `UprightInitializer` (the walker's declared upright pose
+at rest), used by the parity tests. The ball always starts at rest.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-START_KINDS = ("reference", "upright")
+START_KINDS = ("reference", "controller", "upright")
 DEFAULT_START_CLIPS = ("77_02", "09_04", "16_41", "16_49")
 UPRIGHT_POS = (0.0, 0.0, 0.94)  # dm_control cmu_humanoid._UPRIGHT_POS
 UPRIGHT_QUAT = (0.859, 1.0, 1.0, 0.859)  # its _UPRIGHT_QUAT (w, x, y, z), normalised on use
@@ -40,6 +44,16 @@ class StartStates:
         self._frames = None  # (qpos, qvel) of every frame of the start clips
         self.last: tuple[str, int] = ("", 0)  # the clip and frame of the last reference start
         self.last_frames = 0  # that clip's frame count
+
+    def use_reference(self, sources: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
+        """Draw `controller` starts from these (name, qpos, qvel) frame arrays (full humanoid
+        qpos and qvel per frame); `last` then names the source and its frame."""
+        if self.kind != "controller":
+            return
+        if not sources:
+            raise ValueError("use_reference needs at least one (name, qpos, qvel) source")
+        self.clips = tuple(name for name, _, _ in sources)
+        self._frames = [(np.asarray(q), np.asarray(v)) for _, q, v in sources]
 
     def _reference_frames(self):
         if self._frames is None:
@@ -86,13 +100,13 @@ class StartStates:
             return qpos, qvel
         r = sim.humanoid.root_qpos
         q = qpos[r]
-        if self.kind == "reference" or yaw is not None:
+        if self.kind != "upright" or yaw is not None:
             target = heading(_unit(UPRIGHT_QUAT)) + (0.0 if yaw is None else yaw)
             turn = Rotation.from_rotvec([0.0, 0.0, target - heading(q[3:7])])
             q[3:7] = (turn * Rotation.from_quat(q[[4, 5, 6, 3]])).as_quat()[[3, 0, 1, 2]]
             v = sim.humanoid.root_qvel
             qvel[v.start:v.start + 3] = turn.apply(qvel[v.start:v.start + 3])  # angular part is local
-        if self.kind == "reference":
+        if self.kind != "upright":
             q[:2] = position[:2]
             q[2] += position[2]
         else:
