@@ -65,9 +65,9 @@ def cmd_tasks_floors(args) -> int:
     from hvc_core.tasks import TASK_NAMES
     if args.episodes < 1:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
-    rows = [play(t, c, episodes=args.episodes, seed=args.seed, progress=not args.json)
+    rows = [play(t, c, episodes=args.episodes, seed=args.seed, progress=not args.json, start=args.start)
             for t in TASK_NAMES for c in CONTROLLERS]
-    out = {"policy": "random", "episodes": args.episodes, "seed": args.seed, "rows": rows}
+    out = {"policy": "random", "start": args.start, "episodes": args.episodes, "seed": args.seed, "rows": rows}
     if args.out:
         write_json_atomic(args.out, out)
     print(json.dumps(out, indent=2) if args.json else "\n".join(
@@ -112,6 +112,7 @@ def add_parsers(sub, bsub) -> None:
     tf = tsub.add_parser("floors", help="random floors of every task x controller (hvc tasks play for each)")
     tf.add_argument("--episodes", type=int, default=50)
     tf.add_argument("--seed", type=int, default=0)
+    tf.add_argument("--start", choices=START_KINDS, default="reference", help="start states (as tasks play)")
     tf.add_argument("--out", default=None, help="write the table as JSON (e.g. hvc_core/data/floors.json)")
     tf.add_argument("--json", action="store_true")
     tf.set_defaults(func=cmd_tasks_floors)

@@ -153,7 +153,7 @@ def test_cli_play_json_and_bad_input(tmp_path):
     r = _hvc("tasks", "play", "--task", "go_to_target", "--controller", "end_to_end", "--episodes", "2", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert out["episodes"] == 2 and out["task"] == "go_to_target"
+    assert out["episodes"] == 2 and out["task"] == "go_to_target" and out["start"] == "reference"
     lo, hi = out["return_ci95"]
     assert lo <= out["mean_return"] <= hi and "target_reached_fraction" in out and out["decisions_per_episode"] > 0
     r = _hvc("tasks", "play", "--task", "go_to_target", "--controller", "jump", "--episodes", "1")
@@ -164,3 +164,5 @@ def test_cli_play_json_and_bad_input(tmp_path):
     bad.write_text(json.dumps(lib))
     r = _hvc("tasks", "play", "--task", "walls", "--controller", "fragments", "--fragments", str(bad), "--episodes", "1")
     assert r.returncode == 2 and "does not exist" in r.stderr and r.stderr.count("\n") == 1
+    r = _hvc("tasks", "play", "--task", "go_to_target", "--controller", "steerable", "--start", "nowhere")
+    assert r.returncode == 2 and "invalid choice: 'nowhere'" in r.stderr

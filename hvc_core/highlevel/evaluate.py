@@ -24,9 +24,9 @@ AGENTS_DIR = Path(__file__).resolve().parents[1] / "data" / "agents"
 
 
 def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> dict:
-    """Every shipped agent on `episodes` episodes, beside the random floor of its task and
-    controller (the query head's floor is the random fragments policy), with the env steps
-    and wall time it was trained for."""
+    """Every shipped agent on `episodes` episodes, beside the random floor of its task,
+    controller and start states (the query head's floor is the random fragments policy), with
+    the env steps and wall time it was trained for."""
     from hvc_core.highlevel.play import play
     from hvc_core.runs.checkpoint import read_counters
     rows = []
@@ -34,7 +34,7 @@ def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> di
         row = evaluate(path, episodes=episodes, seed=seed, progress=progress)
         counters = read_counters(load_checkpoint(path)["counters"])
         floor = play(row["task"], "fragments" if row["controller"] == "query" else row["controller"],
-                     episodes=episodes, seed=seed, progress=False)
+                     episodes=episodes, seed=seed, progress=False, start=row["start"])
         row.update(agent=path.stem, env_steps=counters["env_steps"], learner_steps=counters.get("learner_steps", 0),
                    wall_seconds=counters.get("wall_seconds", 0.0), floor_mean_return=floor["mean_return"],
                    floor_return_ci95=floor["return_ci95"],
@@ -164,7 +164,8 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
             write_record(run_dir / "episodes" / f"episode_{s}.h5", rec["attrs"], rec["initial"], rec["layout"],
                          rec["steps"], rec["decisions"])
     returns = [r["return"] for r in rows]
-    out = {"task": cfg.task, "controller": cfg.controller, "checkpoint": str(path), "episodes": episodes, "seed": seed,
+    out = {"task": cfg.task, "controller": cfg.controller, "start": cfg.start, "checkpoint": str(path),
+           "episodes": episodes, "seed": seed,
            "mean_return": float(np.mean(returns)), "return_ci95": bootstrap_ci(returns, seed=seed),
            "mean_length": float(np.mean([r["length"] for r in rows])),
            env.task.measure_name: float(np.mean([r["measure"] for r in rows])),
