@@ -7,6 +7,19 @@ from pathlib import Path
 from hvc_core.cli import CliError, print_result
 
 
+def _channels(text: str | None) -> tuple[int, ...] | None:
+    """`--encoder-channels 8,16,16` → (8, 16, 16): one ResNet section per number."""
+    if text is None:
+        return None
+    try:
+        ch = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        ch = ()
+    if not ch or min(ch) < 1:
+        raise CliError(f"--encoder-channels {text}: expected positive integers separated by commas, e.g. 8,16,16")
+    return ch
+
+
 def cmd_train_hl(args) -> int:
     from hvc_core.highlevel.config import HL_CONTROLLERS, PRESETS, preset_config
     from hvc_core.highlevel.trainer import HLTrainer
@@ -26,7 +39,10 @@ def cmd_train_hl(args) -> int:
         raise CliError("--init-from starts a new run; --resume continues one: give one of them")
     over = dict(steps=args.steps, actors=args.actors, seed=args.seed, fragments=args.fragments,
                 init_from=args.init_from, critic_warmup=args.critic_warmup, log_every=args.log_every,
-                checkpoint_every=args.checkpoint_every, lr=args.lr, batch_size=args.batch_size, start=args.start)
+                checkpoint_every=args.checkpoint_every, lr=args.lr, batch_size=args.batch_size, start=args.start,
+                encoder_channels=_channels(args.encoder_channels), updates_per_trajectory=args.updates_per_trajectory)
+    if args.updates_per_trajectory is not None and not args.updates_per_trajectory > 0:
+        raise CliError(f"--updates-per-trajectory must be positive, got {args.updates_per_trajectory}")
     if args.lr is not None and not args.lr > 0:
         raise CliError(f"--lr must be positive, got {args.lr}")
     cfg = preset_config(args.task, args.controller, args.preset, **over)
@@ -93,6 +109,10 @@ def add_parsers(sub) -> None:
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
     t.add_argument("--batch-size", type=int, default=None, help="unrolls per learner update (default 16)")
+    t.add_argument("--encoder-channels", default=None,
+                   help="ResNet sections of the image encoder, e.g. 8,16,16 (default 16,32,32, the paper's)")
+    t.add_argument("--updates-per-trajectory", type=float, default=None,
+                   help="learner updates per unroll written (default 0.25: each step is replayed ~4 times)")
     t.add_argument("--start", choices=START_KINDS, default=None,
                    help="episode start states: reference (default: the core clips), controller (the "
                         "low-level controller's own reference, entered in phase) or upright")

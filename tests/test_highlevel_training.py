@@ -118,6 +118,18 @@ def test_bad_input_is_one_clear_line(tmp_path):
     r = _hvc("train-hl", "--task", "go_to_target", "--controller", "fragments", "--run", str(tmp_path / "y"),
              "--init-from", "hvc_core/data/skills/run.pt", "--serial")
     assert r.returncode == 2 and "not a high-level" in r.stderr
+    r = _hvc("train-hl", "--task", "walls", "--controller", "fragments", "--run", str(tmp_path / "z"),
+             "--encoder-channels", "8,x,16")
+    assert r.returncode == 2 and "--encoder-channels 8,x,16: expected positive integers" in r.stderr
+    r = _hvc("train-hl", "--task", "walls", "--controller", "fragments", "--run", str(tmp_path / "z"),
+             "--updates-per-trajectory", "0")
+    assert r.returncode == 2 and "--updates-per-trajectory must be positive" in r.stderr
+    assert not (tmp_path / "z").exists()
+    # an agent trained from the core clips' starts is not continued on the controller's own
+    r = _hvc("train-hl", "--task", "go_to_target", "--controller", "steerable", "--run", str(tmp_path / "s"),
+             "--init-from", "hvc_core/data/agents/go_to_target-steerable.pt", "--start", "controller", "--serial")
+    assert r.returncode == 2 and "start" in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "s" / "checkpoints").exists()
 
 
 @pytest.mark.parametrize("controller", ["query", "switching", "steerable", "end_to_end", "ball"])
