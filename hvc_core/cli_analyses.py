@@ -2,7 +2,8 @@
 records (kept beside cli.py, which wires it in). Figures are rendered with numpy and written
 by imageio; every --out folder gets a summary.json with the records' provenance. Two take no
 records but re-simulate fragment switches: `switches` (survival by skill pair) and
-`switch SOURCE DEST` (one switch, a video with --out); `occlusion` re-runs the records' episodes
+`switch SOURCE DEST` (one switch, a video with --out); `steering` drives the steerable
+controller with constant inputs and measures how far it turns; `occlusion` re-runs the records' episodes
 closed loop with the salient region of every frame occluded (analyses/occlusion.py)."""
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from analyses.images import heatmap, scatter, upscale, write_png
 from hvc_core.cli import CliError
 
 ANALYSES = ("saliency", "transitions", "query_keys", "decisions", "view3d", "ablations", "comparison", "switches",
-            "switch", "occlusion")
+            "switch", "steering", "occlusion")
 SWITCH_ANALYSES = ("switches", "switch")
 SWITCH_OPTIONS = ("fragments", "trials", "follow", "dest", "seed")
 OCCLUSION_OPTIONS = ("fraction", "seed")
@@ -257,6 +258,8 @@ def cmd_analyse(args) -> int:
         raise CliError(f"unknown analysis {args.name!r} (valid: {', '.join(ANALYSES)})")
     given = [f"--{o}" for o in SWITCH_OPTIONS if getattr(args, o) is not None
              and not (args.name == "occlusion" and o in OCCLUSION_OPTIONS)]
+    if args.name == "steering":
+        return _cmd_steering(args, [g for g in given if g not in ("--trials", "--seed")])
     if args.name not in SWITCH_ANALYSES and given:
         raise CliError(f"{', '.join(given)}: for the switches and switch analyses")
     if args.name != "occlusion" and args.fraction is not None:
@@ -322,6 +325,29 @@ def cmd_analyse(args) -> int:
     return 0
 
 
+def _cmd_steering(args, not_for_it: list[str]) -> int:
+    """`steering`: yaw rate against the steering input (analyses/steering.py)."""
+    from analyses.steering import steering_response
+    if args.inputs or not_for_it or args.out or args.fraction is not None:
+        extra = list(args.inputs) + not_for_it + (["--out"] if args.out else []) + (
+            ["--fraction"] if args.fraction is not None else [])
+        raise CliError(f"hvc analyse steering takes only --trials, --seed and --json (got {' '.join(extra)})")
+    try:
+        r = steering_response(trials=8 if args.trials is None else args.trials, seed=args.seed or 0)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    if args.json:
+        print(json.dumps(_jsonable({"analysis": "steering", **r}), indent=2))
+        return 0
+    print(f"steering: {r['trials']} trials of up to {r['cycles']} gait cycles per input, {r['checkpoint']}")
+    for row in r["rows"]:
+        lo, hi = row["yaw_rate_ci95"]
+        print(f"  u {row['u']:+.2f}: yaw rate {row['yaw_rate_rad_s']:+.3f} rad/s [{lo:+.3f}, {hi:+.3f}] "
+              f"(trained {row['commanded_rad_s']:+.3f}), {row['speed_m_s']:.2f} m/s, fell {row['fell_fraction']:.2f}")
+    print(f"  gain {r['fitted_gain']:.3f} rad/s per unit of u (trained {r['commanded_gain']:.3f})")
+    return 0
+
+
 def _cmd_switch(args) -> int:
     if args.method != "gradient" or args.target != "actor":
         raise CliError("--method and --target are for the saliency analysis")
@@ -374,11 +400,12 @@ def add_parsers(sub) -> None:
                    help="saliency: clip (and normalise) all maps at this percentile of their raw values")
     a.add_argument("--fragments", default=None,
                    help="switches, switch: the fragment library (default: the shipped one)")
-    a.add_argument("--trials", type=int, default=None, help="switches: source fragments per skill pair (default 8)")
+    a.add_argument("--trials", type=int, default=None,
+                   help="switches: source fragments per skill pair; steering: trials per input (default 8)")
     a.add_argument("--follow", type=int, default=None,
                    help="switches, switch: control steps followed after the switch (default 30)")
     a.add_argument("--dest", default=None, help="switches: dest fragment nearest by key | random (default nearest)")
-    a.add_argument("--seed", type=int, default=None, help="switches, switch, occlusion: seed (default 0)")
+    a.add_argument("--seed", type=int, default=None, help="switches, switch, steering, occlusion: seed (default 0)")
     a.add_argument("--fraction", type=float, default=None,
                    help="occlusion: share of each decision frame's pixels occluded (default 0.1)")
     a.set_defaults(func=cmd_analyse)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hvc_core.skills.controllers import STEER_RANGE  # the steerable skill's input range, one definition
 from hvc_core.tasks.base import TaskEnv
 from hvc_core.tracking.env import clip_phase
 
@@ -30,7 +31,6 @@ CONTROLLERS = ("fragments", "switching", "steerable", "end_to_end", "ball")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATA = REPO_ROOT / "hvc_core" / "data"
 DEFAULT_FRAGMENTS = DATA / "fragments.json"
-STEER_RANGE = 1.5
 
 
 class ActionError(ValueError):
@@ -279,6 +279,7 @@ class SteerableController(DecisionEnv):
         super().__init__(env)
         self.checkpoint, self.policy, steer = _load_controller(env, "steerable", checkpoint)
         self.clip = steer.clip
+        self.turn_rate_per_unit = steer.turn_rate_per_unit  # rad/s per unit of u, as it was trained
         self.frame = 0
         self.low, self.high = -STEER_RANGE, STEER_RANGE
         env.starts.use_reference([(self.clip.id, self.clip.qpos, self.clip.qvel)])
