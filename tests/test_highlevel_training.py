@@ -169,3 +169,30 @@ def test_a_changed_fragment_library_is_refused(tmp_path):
     lib.write_text(json.dumps(data))
     r = _hvc("eval-hl", str(run), "--episodes", "1")
     assert r.returncode == 2 and "another library" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_a_controller_start_agent_records_its_start_and_resimulates(tmp_path):
+    """`start="controller"` travels with the run: its evaluation starts there, the records
+    name it, and re-simulation from the record's seed rebuilds the same start and rewards."""
+    from hvc_core.highlevel.evaluate import evaluate, resimulate
+    from hvc_core.highlevel.trainer import HLTrainer
+    from hvc_core.runs.records import list_records, read_record
+    cfg = preset_config("go_to_target", "steerable", steps=200, log_every=100, checkpoint_every=10_000, min_replay=4,
+                        batch_size=4, updates_per_trajectory=1.0, start="controller")
+    tr = HLTrainer(cfg, tmp_path / "run", serial=True, progress=False)
+    tr.train()
+    tr.close()
+    out = evaluate(tmp_path / "run", episodes=1, seed=5, record=True, progress=False)
+    assert out["start"] == "controller"
+    rec = read_record(list_records(tmp_path / "run")[0])
+    assert rec["attrs"]["start"] == "controller"
+    again = resimulate(rec)
+    assert again["same_start"]
+    np.testing.assert_allclose(again["rewards"], rec["steps"]["reward"], atol=1e-9)
+    # the start pose is a frame of the run cycle: its joints are those of one of its frames
+    from hvc_core.highlevel.controllers import make_controller
+    from hvc_core.tasks import TaskEnv, make_task
+    env = TaskEnv(make_task("go_to_target"), start="controller", seed=0)
+    cycle = make_controller("steerable", env).clip.qpos[:, 7:]
+    joints = rec["initial"]["qpos"][env.sim.humanoid.joint_qpos]
+    assert np.abs(cycle - joints).max(axis=1).min() < 1e-9
