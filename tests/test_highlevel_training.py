@@ -196,3 +196,17 @@ def test_a_controller_start_agent_records_its_start_and_resimulates(tmp_path):
     cycle = make_controller("steerable", env).clip.qpos[:, 7:]
     joints = rec["initial"]["qpos"][env.sim.humanoid.joint_qpos]
     assert np.abs(cycle - joints).max(axis=1).min() < 1e-9
+
+
+def test_eval_zoo_rows_every_shipped_agent_beside_its_floor():
+    from hvc_core.highlevel.evaluate import AGENTS_DIR
+    r = _hvc("eval-hl", "--zoo", "--episodes", "1", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads(r.stdout)["rows"]
+    assert sorted(row["agent"] for row in rows) == sorted(p.stem for p in AGENTS_DIR.glob("*.pt"))
+    for row in rows:
+        assert row["agent"] == f"{row['task']}-{row['controller']}" and row["episodes"] == 1
+        assert row["env_steps"] > 0 and row["wall_seconds"] > 0
+        (lo, hi), (flo, fhi) = row["return_ci95"], row["floor_return_ci95"]
+        assert lo <= row["mean_return"] <= hi and flo <= row["floor_mean_return"] <= fhi
+        assert row["ci_above_floor"] == (lo > fhi) and "floor_measure" in row

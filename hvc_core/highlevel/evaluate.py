@@ -29,6 +29,7 @@ def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> di
     the env steps and wall time it was trained for."""
     from hvc_core.highlevel.play import play
     from hvc_core.runs.checkpoint import read_counters
+    from hvc_core.tasks import make_task
     rows = []
     for path in sorted(AGENTS_DIR.glob("*.pt")):
         row = evaluate(path, episodes=episodes, seed=seed, progress=progress)
@@ -37,7 +38,7 @@ def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> di
                      episodes=episodes, seed=seed, progress=False, start=row["start"])
         row.update(agent=path.stem, env_steps=counters["env_steps"], learner_steps=counters.get("learner_steps", 0),
                    wall_seconds=counters.get("wall_seconds", 0.0), floor_mean_return=floor["mean_return"],
-                   floor_return_ci95=floor["return_ci95"],
+                   floor_return_ci95=floor["return_ci95"], floor_measure=floor[make_task(row["task"]).measure_name],
                    ci_above_floor=row["return_ci95"][0] > floor["return_ci95"][1])
         rows.append(row)
     return {"rows": rows, "episodes": episodes, "seed": seed}
