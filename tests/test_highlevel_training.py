@@ -210,3 +210,9 @@ def test_eval_zoo_rows_every_shipped_agent_beside_its_floor():
         (lo, hi), (flo, fhi) = row["return_ci95"], row["floor_return_ci95"]
         assert lo <= row["mean_return"] <= hi and flo <= row["floor_mean_return"] <= fhi
         assert row["ci_above_floor"] == (lo > fhi) and "floor_measure" in row
+        if row["controller"] in ("fragments", "query"):  # the floor plays the agent's own library
+            from hvc_core.highlevel.trainer import hl_config_of
+            from hvc_core.runs.checkpoint import load_checkpoint
+            path = AGENTS_DIR / f"{row['agent']}.pt"
+            lib = hl_config_of(load_checkpoint(path), path).fragments or "hvc_core/data/fragments.json"
+            assert row["fragments"] == lib

@@ -13,7 +13,7 @@ import torch
 
 from hvc_core.highlevel.actor import build_agent, build_env
 from hvc_core.highlevel.agent import Policy, agent_proprio
-from hvc_core.highlevel.play import bootstrap_ci
+from hvc_core.highlevel.play import bootstrap_ci, repo_relative
 from hvc_core.highlevel.trainer import hl_config_of
 from hvc_core.io import file_sha256
 from hvc_core.runs.checkpoint import load_checkpoint, resolve_checkpoint
@@ -25,8 +25,8 @@ AGENTS_DIR = Path(__file__).resolve().parents[1] / "data" / "agents"
 
 def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> dict:
     """Every shipped agent on `episodes` episodes, beside the random floor of its task,
-    controller and start states (the query head's floor is the random fragments policy), with
-    the env steps and wall time it was trained for."""
+    controller, start states and fragment library (the query head's floor is the random
+    fragments policy over its library), with the env steps and wall time it was trained for."""
     from hvc_core.highlevel.play import play
     from hvc_core.runs.checkpoint import read_counters
     from hvc_core.tasks import make_task
@@ -35,7 +35,7 @@ def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> di
         row = evaluate(path, episodes=episodes, seed=seed, progress=progress)
         counters = read_counters(load_checkpoint(path)["counters"])
         floor = play(row["task"], "fragments" if row["controller"] == "query" else row["controller"],
-                     episodes=episodes, seed=seed, progress=False, start=row["start"])
+                     episodes=episodes, seed=seed, progress=False, start=row["start"], fragments=row.get("fragments"))
         row.update(agent=path.stem, env_steps=counters["env_steps"], learner_steps=counters.get("learner_steps", 0),
                    wall_seconds=counters.get("wall_seconds", 0.0), floor_mean_return=floor["mean_return"],
                    floor_return_ci95=floor["return_ci95"], floor_measure=floor[make_task(row["task"]).measure_name],
@@ -158,7 +158,6 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
         rows.append(stats)
         chosen.update(stats["chosen"])
         if rec is not None:
-            from hvc_core.highlevel.play import repo_relative
             rec["attrs"].update(checkpoint=repo_relative(path), checkpoint_sha256=ck_sha,
                                 fragments=repo_relative(dec.path) if hasattr(dec, "path") else "",
                                 fragments_sha256=file_sha256(dec.path) if hasattr(dec, "path") else "")
@@ -174,6 +173,8 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
     if dec.discrete:
         out["fragments_used" if cfg.controller in ("fragments", "query") else "behaviours_used"] = \
             f"{len(chosen)}/{dec.num_actions}"
+    if cfg.controller in ("fragments", "query"):
+        out["fragments"] = repo_relative(dec.path)
     if record:
         out["records"] = str(run_dir / "episodes")
     env.close()
