@@ -93,6 +93,8 @@ def test_train_resume_eval_record_resimulate(tmp_path):
     from hvc_core.runs.records import list_records, read_record
     recs = list_records(run)
     assert len(recs) == 2
+    from hvc_core.highlevel.play import episode_seed
+    assert sorted(read_record(p)["attrs"]["seed"] for p in recs) == [episode_seed(0, 0), episode_seed(0, 1)]
     rec = read_record(recs[0])
     st, dc = rec["steps"], rec["decisions"]
     for k in ("decision", "action", "reward", "proprio", "prev_reward", "prev_action", "h", "c", "qpos", "qvel",

@@ -19,6 +19,7 @@ import torch
 from hvc_core.highlevel.agent import Agent, AgentConfig, Policy, agent_proprio
 from hvc_core.highlevel.config import HLConfig, config_from_dict
 from hvc_core.highlevel.controllers import STEER_RANGE, body_of, make_controller
+from hvc_core.highlevel.play import episode_seed
 from hvc_core.tasks import TaskEnv, make_task
 
 
@@ -89,7 +90,7 @@ class HLActor:
         record with `final` set holds the inputs of its final observation."""
         cfg, dec, pol = self.cfg, self.dec, self.policy
         while True:
-            obs = dec.reset((self.seed * 1_000_003 + self.episodes_started) % 2 ** 32)
+            obs = dec.reset(episode_seed(self.seed, self.episodes_started))
             self.episodes_started += 1
             pol.reset()
             episode = {"return": 0.0, "length": 0, "decisions": 0, "actions": set()}

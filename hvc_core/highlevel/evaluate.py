@@ -13,7 +13,7 @@ import torch
 
 from hvc_core.highlevel.actor import build_agent, build_env
 from hvc_core.highlevel.agent import Policy, agent_proprio
-from hvc_core.highlevel.play import bootstrap_ci, repo_relative
+from hvc_core.highlevel.play import bootstrap_ci, episode_seed, repo_relative
 from hvc_core.highlevel.trainer import hl_config_of
 from hvc_core.io import file_sha256
 from hvc_core.runs.checkpoint import load_checkpoint, resolve_checkpoint
@@ -153,7 +153,7 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
     ck_sha = file_sha256(path)
     rows, chosen = [], set()
     for i in tqdm(range(episodes), desc="eval-hl", disable=not progress, leave=False):
-        s = (seed * 1_000_003 + i) % 2 ** 32
+        s = episode_seed(seed, i)
         stats, rec = run_episode(agent, cfg, env, dec, s, record=record, policy_seed=s)
         rows.append(stats)
         chosen.update(stats["chosen"])

@@ -26,6 +26,13 @@ def bootstrap_ci(values, level: float = 0.95, samples: int = 2000, seed: int = 0
     return [float(np.quantile(means, a)), float(np.quantile(means, 1 - a))]
 
 
+def episode_seed(seed: int, i: int) -> int:
+    """The layout-and-start seed of episode i of a run seeded `seed`: the same for the random
+    floor (`tasks play`), the evaluation (`eval-hl`) and the actors, so that a floor and an
+    agent evaluated with one seed meet the same episodes."""
+    return (seed * 1_000_003 + i) % 2 ** 32
+
+
 def repo_relative(path: str | Path) -> str:
     """A path inside the repository as relative to it (shipped files name themselves so)."""
     from hvc_core.highlevel.controllers import REPO_ROOT
@@ -58,7 +65,7 @@ def play(task: str, controller: str, episodes: int = 10, seed: int = 0, fragment
         from hvc_core.sim.render import tracking_camera
     bar = tqdm(range(episodes), desc=f"{task}/{controller}", disable=not progress, leave=False)
     for ep in bar:
-        dec.reset(seed * 100_003 + ep)
+        dec.reset(episode_seed(seed, ep))
         if video is not None:
             third = tracking_camera(env.model, 192, 192) if third is None else third
             third.rebind(env.model)
