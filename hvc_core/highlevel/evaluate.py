@@ -151,6 +151,8 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
     env.depth = env.vision and (depth or record)  # recorded vision episodes keep their depth
     run_dir = Path(out_dir) if out_dir is not None else path.parent.parent
     ck_sha = file_sha256(path)
+    library = repo_relative(dec.path) if hasattr(dec, "path") else ""  # fragments and query: their library
+    library_sha = file_sha256(dec.path) if library else ""
     rows, chosen = [], set()
     for i in tqdm(range(episodes), desc="eval-hl", disable=not progress, leave=False):
         s = episode_seed(seed, i)
@@ -159,8 +161,7 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
         chosen.update(stats["chosen"])
         if rec is not None:
             rec["attrs"].update(checkpoint=repo_relative(path), checkpoint_sha256=ck_sha,
-                                fragments=repo_relative(dec.path) if hasattr(dec, "path") else "",
-                                fragments_sha256=file_sha256(dec.path) if hasattr(dec, "path") else "")
+                                fragments=library, fragments_sha256=library_sha)
             write_record(run_dir / "episodes" / f"episode_{s}.h5", rec["attrs"], rec["initial"], rec["layout"],
                          rec["steps"], rec["decisions"])
     returns = [r["return"] for r in rows]
@@ -173,8 +174,8 @@ def evaluate(target: str | Path, episodes: int = 50, seed: int = 0, record: bool
     if dec.discrete:
         out["fragments_used" if cfg.controller in ("fragments", "query") else "behaviours_used"] = \
             f"{len(chosen)}/{dec.num_actions}"
-    if cfg.controller in ("fragments", "query"):
-        out["fragments"] = repo_relative(dec.path)
+    if library:
+        out["fragments"] = library
     if record:
         out["records"] = str(run_dir / "episodes")
     env.close()
