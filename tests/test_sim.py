@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hvc_core.sim.humanoid import N_SUBSTEPS, PHYSICS_TIMESTEP, Humanoid, floor_model
-from hvc_core.sim.physics import HumanoidSim
+from hvc_core.sim.physics import HumanoidSim, physics_steps
 from hvc_core.sim.render import egocentric_camera
 
 
@@ -43,6 +43,36 @@ def test_fast_step_equals_raw_mj_step(dmc_env):
         raw.ctrl[:] = a
         mujoco.mj_step(m, raw, N_SUBSTEPS)
     assert np.array_equal(sim.data.qpos, raw.qpos) and np.array_equal(sim.data.qvel, raw.qvel)
+
+
+@pytest.mark.parametrize("n", [1, 2, 6])
+def test_physics_steps_skip_only_unread_sensors(dmc_env, n):
+    """Sensors computed only where read: the same trajectory, warm start and final sensor
+    readings (touch and torque included: the body falls and lands) as every sensor every
+    step; with sensors=False the same trajectory too. The model's flags are left as found."""
+    m = dmc_env.physics.model.ptr
+    full, fast, blind = (mujoco.MjData(m) for _ in range(3))
+    for d in (full, fast, blind):
+        d.qpos[:] = dmc_env.physics.data.qpos
+        mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(1)
+    touched = False
+    for _ in range(120 // n):
+        a = rng.uniform(-1, 1, m.nu)
+        for d in (full, fast, blind):
+            d.ctrl[:] = a
+        mujoco.mj_step2(m, full)
+        if n > 1:
+            mujoco.mj_step(m, full, n - 1)
+        mujoco.mj_step1(m, full)
+        physics_steps(m, fast, n)
+        physics_steps(m, blind, n, sensors=False)
+        assert np.array_equal(fast.sensordata, full.sensordata)
+        touched |= bool(np.any(full.sensordata[m.sensor_adr[m.sensor_type == mujoco.mjtSensor.mjSENS_TOUCH]] > 0))
+    for d in (fast, blind):
+        for field in ("qpos", "qvel", "qacc_warmstart", "act"):
+            assert np.array_equal(getattr(d, field), getattr(full, field)), field
+    assert touched and full.ncon > 0 and m.opt.disableflags == 0
 
 
 def test_proprioception_matches_dm_control_observables(dmc_env):

@@ -2,7 +2,8 @@
 
 `HumanoidSim.step` runs the SPEC's 6 physics substeps with raw `mujoco` calls, split as
 mj_step2 / mj_step / mj_step1 so that positions, velocities and sensors in `data` are those
-of the new state without an extra mj_forward. Proprioception is NumPy indexing into `data`.
+of the new state without an extra mj_forward (`physics_steps`). Proprioception is NumPy
+indexing into `data`.
 """
 from __future__ import annotations
 
@@ -10,6 +11,33 @@ import mujoco
 import numpy as np
 
 from hvc_core.sim.humanoid import N_SUBSTEPS, Humanoid
+
+
+_NO_SENSORS = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+
+
+def physics_steps(model: mujoco.MjModel, data: mujoco.MjData, n: int, sensors: bool = True) -> None:
+    """`n` physics steps from a state whose mj_step1 is done (dm_control's Physics.step
+    split: mj_step2, then mj_step1 of the new state), computing sensors only where they are
+    read: the acceleration stage of the last step (accelerometer, touch, torque) and the
+    position/velocity stage of the new state. The intermediate states' sensors feed nothing
+    in the dynamics, so the trajectory and the final `sensordata` are bit-identical to
+    computing them all (tests/test_physics.py); it saves ~9 % of a humanoid's step.
+    `sensors=False` skips them in the last step too (a substep whose sensors no one reads)."""
+    flags = int(model.opt.disableflags)
+    try:
+        model.opt.disableflags = flags | _NO_SENSORS
+        if n > 1:
+            mujoco.mj_step2(model, data)  # step 1 ends
+            if n > 2:
+                mujoco.mj_step(model, data, n - 2)  # steps 2 … n−1
+            mujoco.mj_step1(model, data)  # step n begins
+        if sensors:
+            model.opt.disableflags = flags
+        mujoco.mj_step2(model, data)  # step n ends: the acceleration-stage sensors
+        mujoco.mj_step1(model, data)  # the new state: position- and velocity-stage sensors
+    finally:
+        model.opt.disableflags = flags
 
 
 class HumanoidSim:
@@ -64,9 +92,7 @@ class HumanoidSim:
         """One control step (N_SUBSTEPS physics steps) with the given normalized action."""
         m, d = self.model, self.data
         d.ctrl[self.humanoid.actuators] = ctrl
-        mujoco.mj_step2(m, d)
-        mujoco.mj_step(m, d, N_SUBSTEPS - 1)
-        mujoco.mj_step1(m, d)
+        physics_steps(m, d, N_SUBSTEPS)
 
     # --- observation -----------------------------------------------------------------------
     def proprioception(self, out: np.ndarray | None = None) -> np.ndarray:

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from hvc_core.sim.humanoid import N_SUBSTEPS, PREFIX
-from hvc_core.sim.physics import HumanoidSim
+from hvc_core.sim.physics import HumanoidSim, physics_steps
 
 
 def _walker_geoms(model: mujoco.MjModel, root_body: int) -> np.ndarray:
@@ -55,13 +55,10 @@ class BodySim:
         m, d = self.model, self.data
         self.set_action(action)
         if substep_hook is None:
-            mujoco.mj_step2(m, d)
-            mujoco.mj_step(m, d, N_SUBSTEPS - 1)
-            mujoco.mj_step1(m, d)
+            physics_steps(m, d, N_SUBSTEPS)
             return
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step2(m, d)
-            mujoco.mj_step1(m, d)
+        for i in range(N_SUBSTEPS):  # hooks read contacts and positions, never sensors
+            physics_steps(m, d, 1, sensors=i == N_SUBSTEPS - 1)
             substep_hook(d)
 
     def set_action(self, action: np.ndarray) -> None:
