@@ -74,11 +74,14 @@ def cmd_eval_hl(args) -> int:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
     if bool(args.zoo) == bool(args.target):
         raise CliError("give a run folder or checkpoint, or --zoo (the shipped agents), not both")
+    if args.only and not args.zoo:
+        raise CliError("--only names shipped agents: it goes with --zoo")
     try:
         if args.zoo:
             if not list(AGENTS_DIR.glob("*.pt")):
                 raise CliError(f"no shipped agents in {AGENTS_DIR}")
-            out = evaluate_zoo(episodes=args.episodes, seed=args.seed, progress=not args.json)
+            only = [a for a in (args.only or "").split(",") if a]
+            out = evaluate_zoo(episodes=args.episodes, seed=args.seed, progress=not args.json, only=only)
         else:
             out = evaluate(args.target, episodes=args.episodes, seed=args.seed, record=args.record,
                            progress=not args.json, out_dir=args.out)
@@ -121,6 +124,8 @@ def add_parsers(sub) -> None:
     e = sub.add_parser("eval-hl", help="evaluate a high-level agent; --record writes every episode (HDF5)")
     e.add_argument("target", nargs="?", default=None, help="run folder or checkpoint")
     e.add_argument("--zoo", action="store_true", help="every shipped agent (hvc_core/data/agents), beside its random floor")
+    e.add_argument("--only", default=None, help="with --zoo: these agents only (names, comma-separated, "
+                   "e.g. walls-fragments)")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--record", action="store_true", help="write <run>/episodes/episode_<seed>.h5")

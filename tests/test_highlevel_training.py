@@ -218,3 +218,14 @@ def test_eval_zoo_rows_every_shipped_agent_beside_its_floor():
             path = AGENTS_DIR / f"{row['agent']}.pt"
             lib = hl_config_of(load_checkpoint(path), path).fragments or "hvc_core/data/fragments.json"
             assert row["fragments"] == lib
+
+
+def test_eval_zoo_only_some_agents_and_unknown_names_refused():
+    r = _hvc("eval-hl", "--zoo", "--only", "go_to_target-ball", "--episodes", "1", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert [row["agent"] for row in json.loads(r.stdout)["rows"]] == ["go_to_target-ball"]
+    bad = _hvc("eval-hl", "--zoo", "--only", "go_to_target-ball,walls-teleport", "--episodes", "1")
+    assert bad.returncode == 2 and "walls-teleport" in bad.stderr and "go_to_target-fragments" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+    bad = _hvc("eval-hl", "hvc_core/data/agents/go_to_target-ball.pt", "--only", "go_to_target-ball")
+    assert bad.returncode == 2 and "--zoo" in bad.stderr

@@ -23,15 +23,22 @@ from hvc_core.runs.records import write_record
 AGENTS_DIR = Path(__file__).resolve().parents[1] / "data" / "agents"
 
 
-def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True) -> dict:
-    """Every shipped agent on `episodes` episodes, beside the random floor of its task,
-    controller, start states and fragment library (the query head's floor is the random
-    fragments policy over its library), with the env steps and wall time it was trained for."""
+def evaluate_zoo(episodes: int = 50, seed: int = 0, progress: bool = True, only: list[str] | None = None) -> dict:
+    """Every shipped agent (or those named in `only`) on `episodes` episodes, beside the
+    random floor of its task, controller, start states and fragment library (the query
+    head's floor is the random fragments policy over its library), with the env steps and
+    wall time it was trained for."""
     from hvc_core.highlevel.play import play
     from hvc_core.runs.checkpoint import read_counters
     from hvc_core.tasks import make_task
+    paths = sorted(AGENTS_DIR.glob("*.pt"))
+    if only:
+        unknown = sorted(set(only) - {p.stem for p in paths})
+        if unknown:
+            raise ValueError(f"no shipped agent {', '.join(unknown)} (shipped: {', '.join(p.stem for p in paths)})")
+        paths = [p for p in paths if p.stem in only]
     rows = []
-    for path in sorted(AGENTS_DIR.glob("*.pt")):
+    for path in paths:
         row = evaluate(path, episodes=episodes, seed=seed, progress=progress)
         counters = read_counters(load_checkpoint(path)["counters"])
         floor = play(row["task"], "fragments" if row["controller"] == "query" else row["controller"],
