@@ -229,3 +229,19 @@ def test_eval_zoo_only_some_agents_and_unknown_names_refused():
     assert len(bad.stderr.strip().splitlines()) == 1
     bad = _hvc("eval-hl", "hvc_core/data/agents/go_to_target-ball.pt", "--only", "go_to_target-ball")
     assert bad.returncode == 2 and "--zoo" in bad.stderr
+
+
+def test_bench_hl_measures_the_shipped_agents_config():
+    from hvc_core.bench.hl_bench import shipped_config
+    from hvc_core.highlevel.evaluate import AGENTS_DIR
+    from hvc_core.highlevel.trainer import hl_config_of
+    from hvc_core.runs.checkpoint import load_checkpoint
+    for task in ("go_to_target", "walls"):
+        path = AGENTS_DIR / f"{task}-fragments.pt"
+        shipped = hl_config_of(load_checkpoint(path), path)
+        cfg, source = shipped_config(task, "fragments")
+        assert source == f"shipped agent {path.name}"
+        assert (cfg.encoder_channels, cfg.fragments, cfg.unroll) == (shipped.encoder_channels, shipped.fragments, shipped.unroll)
+        assert cfg.init_from == "" and cfg.critic_warmup == 0
+    cfg, source = shipped_config("gaps", "fragments")  # no gaps agent ships: the task's preset
+    assert source == "preset" and cfg == preset_config("gaps", "fragments")

@@ -1,6 +1,7 @@
 """`hvc bench hl`: does the high-level learner keep up with its actors (SPEC §10)?
 
-For each task/controller, the shipped config's actors run as Ray actors (1, then 2) while
+For each task/controller, the shipped config's actors (the shipped agent's config,
+`hvc_core/data/agents/<task>-<controller>.pt`, where one ships; else the task's preset) run as Ray actors (1, then 2) while
 the learner, in this process, updates as fast as it can on the replay they fill. Measured
 over `seconds` of wall time after a warm-up: the actors' env steps per second (all actors
 together) and the learner's transitions per second (updates × batch × unroll). The learner
@@ -9,6 +10,7 @@ keeps up when learner_over_actor ≥ 1: it can consume every transition the acto
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import torch
@@ -56,14 +58,26 @@ def _measure(cfg, actors: int, seconds: float, warmup: float) -> dict:
             "updates": updates, "env_steps": steps, "seconds": dt}
 
 
+def shipped_config(task: str, controller: str):
+    """(config, where it came from): the shipped agent's, else the task's preset."""
+    from hvc_core.highlevel.evaluate import AGENTS_DIR
+    from hvc_core.highlevel.trainer import hl_config_of
+    from hvc_core.runs.checkpoint import load_checkpoint
+    path = AGENTS_DIR / f"{task}-{controller}.pt"
+    if path.is_file():
+        return dataclasses.replace(hl_config_of(load_checkpoint(path), path), init_from="", critic_warmup=0), \
+            f"shipped agent {path.name}"
+    return preset_config(task, controller), "preset"
+
+
 def bench_hl(seconds: float = 30.0, warmup: float = 10.0, rows=ROWS) -> dict:
     torch.set_num_threads(1)
     out = []
     for task, controller in rows:
-        cfg = preset_config(task, controller)
+        cfg, source = shipped_config(task, controller)
         one = _measure(cfg, 1, seconds, warmup)
         two = _measure(cfg, 2, seconds, warmup)
-        out.append({"task": task, "controller": controller, "encoder_channels": list(cfg.encoder_channels),
+        out.append({"task": task, "controller": controller, "config": source, "encoder_channels": list(cfg.encoder_channels),
                     "batch_size": cfg.batch_size, "unroll": cfg.unroll,
                     "actor_env_steps_per_s": one["actor_env_steps_per_s"],
                     "learner_transitions_per_s": one["learner_transitions_per_s"],
