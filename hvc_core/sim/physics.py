@@ -22,7 +22,7 @@ def physics_steps(model: mujoco.MjModel, data: mujoco.MjData, n: int, sensors: b
     read: the acceleration stage of the last step (accelerometer, touch, torque) and the
     position/velocity stage of the new state. The intermediate states' sensors feed nothing
     in the dynamics, so the trajectory and the final `sensordata` are bit-identical to
-    computing them all (tests/test_physics.py); it saves ~9 % of a humanoid's step.
+    computing them all (tests/test_sim.py); it saves ~7–9 % of the physics' time.
     `sensors=False` skips them in the last step too (a substep whose sensors no one reads)."""
     flags = int(model.opt.disableflags)
     try:
