@@ -3,9 +3,9 @@
 For each task/controller, actors of the shipped config (the shipped agent's,
 `hvc_core/data/agents/<task>-<controller>.pt`, where one ships; else the task's preset) run
 as Ray actors (1, then 2) while the learner, in this process, updates as fast as it can on
-the replay they fill. Measured
-over `seconds` of wall time after a warm-up: the actors' env steps per second (all actors
-together) and the learner's transitions per second (updates × batch × unroll). The learner
+the replay they fill. Measured over `seconds` of wall time after a warm-up: the actors' env
+steps per second (all actors together) and the learner's transitions per second (updates ×
+batch × unroll). The learner
 keeps up when learner_over_actor ≥ 1: it can consume every transition the actors produce.
 `scaling_2_over_1` is the actors' throughput with 2 Ray actors over 1.
 """
